@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-import sys
 from pathlib import Path
 
-STUDIES = {"leonard": "runtime.studies.leonard", "homer": "runtime.studies.homer", "mpc": "runtime.studies.mpc"}
+from .studies import available
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -26,11 +24,9 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    try:
-        study = importlib.import_module(STUDIES[args.model])
-    except ModuleNotFoundError as exc:
-        print(f"error: no study for {args.model!r} yet ({exc})", file=sys.stderr)
-        return 2
+    study = available()[args.model]
+    if args.only is not None and args.only not in study.parts:
+        args.parser.error(f"--only for {study.name} must be one of {list(study.parts)}, got {args.only!r}")
     out = args.out or Path("reports") / args.model
     study.run_report(out=Path(out), quick=args.quick, only=args.only)
     return 0
@@ -52,12 +48,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="functions, signatures and cross-check residuals of a generated model")
     p.add_argument("model")
     p.set_defaults(func=_info)
-    p = sub.add_parser("report", help="reproduce a thesis: report.md, report.json and figures")
-    p.add_argument("model", choices=sorted(STUDIES))
+    studies = available()
+    p = sub.add_parser("report", help="reproduce a thesis: report.md, report.json and figures",
+                       description="Registered studies: " + "; ".join(f"{s.name}: {s.title} (parts: "
+                                                                     f"{', '.join(s.parts)})" for s in studies.values()))
+    p.add_argument("model", choices=list(studies), help="the study to run")
     p.add_argument("--quick", action="store_true", help="reduced grids and run counts (what `make demo` uses)")
     p.add_argument("--only", default=None, help="run one part of the study only")
     p.add_argument("--out", type=Path, default=None, help="output folder (default reports/<model>)")
-    p.set_defaults(func=_report)
+    p.set_defaults(func=_report, parser=p)
     p = sub.add_parser("bench", help="benchmarks that live in the runtime (mpc: ours vs CasADi qpsol vs do-mpc)")
     p.add_argument("what", choices=["mpc"])
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of that benchmark (e.g. --json FILE)")

@@ -66,6 +66,12 @@ def model_source_hash(name: str, derive_dir: Path = DERIVE) -> str | None:
     return hashlib.sha256(f.read_bytes()).hexdigest() if f.exists() else None
 
 
+def available_models(root: Path | str | None = None) -> list[str]:
+    """Names of the generated models under ``root`` (default: the repository's ``generated/``)."""
+    folder = Path(root) if root is not None else GENERATED
+    return sorted(m.parent.name for m in folder.glob("*/manifest.json"))
+
+
 def load(name: str, root: Path | str | None = None, backend: str = "auto", check_stale: bool = True) -> "GeneratedModel":
     """Load ``generated/<name>``.
 

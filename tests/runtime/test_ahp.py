@@ -10,7 +10,7 @@ import pytest
 
 from runtime import ahp
 
-LEONARD = Path(__file__).resolve().parents[2] / "runtime" / "studies" / "thesis_leonard.json"
+LEONARD = Path(__file__).resolve().parents[2] / "runtime" / "studies" / "leonard" / "thesis.json"
 
 
 def ratio_matrix(w: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 from runtime import ekf as E
 from runtime.estimation import kalman_update
-from runtime.studies import homer_ekf as H
+from runtime.studies.homer import ekf as H
 from runtime.trajectories import circle
 
 ASYM = {"phi1": 0.2, "phi2": 2.3, "phi3": 4.0}

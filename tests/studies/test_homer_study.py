@@ -11,6 +11,8 @@ import pytest
 
 from runtime.simulate import Results, Run
 from runtime.studies import homer as H
+from runtime.studies.homer import report as HR
+from runtime.studies.homer import setup as HS
 
 ROW_KEYS = {"latency_s", "noise_scale", "mass_scale", "runs", "position_max_m_mean", "position_max_m_std",
             "orientation_max_rad_mean", "orientation_max_rad_std", "diverged"}
@@ -114,7 +116,7 @@ def test_report_part_writes_json(tmp_path):
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["robustness"] == [] and doc["model"] == "homer"
     ids = {e["id"] for e in doc["entries"]}
-    thesis = json.loads(H.THESIS_FILE.read_text())
+    thesis = json.loads(HS.THESIS_FILE.read_text())
     assert ids <= {e["id"] for e in thesis["entries"]}
     assert {"homer.fig14.pid_over_pd.position", "homer.pid.position_error.max"} <= ids
     for e in doc["entries"]:
@@ -123,17 +125,6 @@ def test_report_part_writes_json(tmp_path):
     assert rep.meta["only"] == "pid"
     with pytest.raises(ValueError, match="only"):
         H.run_report(tmp_path, quick=True, only="nope")
-
-
-def test_ekf_hook_without_the_module(monkeypatch, study, tmp_path):
-    import importlib.util
-
-    from runtime.report import Report
-
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
-    rep = Report("homer", "t")
-    H._Builder(study, True, rep, tmp_path).ekf()
-    assert rep.sections and "not present" in rep.sections[0][1]
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ import scipy.linalg
 
 from runtime.report import Report
 from runtime.studies import leonard as L
+from runtime.studies.leonard import report as LR
 from runtime.studies.leonard import (BODY, DEFAULT, POS_A, POS_B, POS_S, Case, Leonard,
                                      MonteCarlo, Variant)
 from tests.oracles import leonard_thesis as lt
@@ -182,7 +183,7 @@ def test_poles_signs_and_k_e_erratum(st):
 
 # ------------------------------------------------------------------ sweeps
 def test_optimal_antenna_forward_torque_model(st):
-    b = L._Builder(st, L._Grids.make(True), Report("leonard", "t"))
+    b = LR._Builder(st, LR._Grids.make(True), Report("leonard", "t"))
     cross, argmin, env = b.optimal_antenna(Case(motor=False))
     assert cross == pytest.approx(0.4, rel=0.10)        # Section 4.2.3: 'abscissa 0.4m'
     assert abs(argmin - cross) < BODY / 40 + 1e-9

@@ -19,6 +19,8 @@ import scipy.optimize
 
 import runtime
 from runtime.studies import mpc as S
+from runtime import trajectories as tr
+from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
 
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 TIGHT = dict(eps_abs=1e-11, eps_rel=1e-11, polish=True, max_iter=50000, jit=False)
@@ -97,7 +99,7 @@ def test_unconstrained_mpc_with_dare_terminal_cost_is_the_lqr(leonard):
     Ts, N = S.LEONARD_TS, 15
     sys_d = control.c2d(control.ss(F, G, np.eye(5), np.zeros((5, 2))), Ts, method="zoh")
     K, _, _ = control.dlqr(sys_d.A, sys_d.B, S.LEONARD_Q, S.LEONARD_R)
-    mpc = S.LTVMPC(linear_function(F, G), S.MPCSettings(horizon=N, Ts=Ts, Q=S.LEONARD_Q,
+    mpc = LTVMPC(linear_function(F, G), MPCSettings(horizon=N, Ts=Ts, Q=S.LEONARD_Q,
                                                         R=S.LEONARD_R, **TIGHT))
     rng = np.random.default_rng(0)
     for _ in range(3):
@@ -111,7 +113,7 @@ def test_unconstrained_mpc_with_dare_terminal_cost_is_the_lqr(leonard):
 def test_constrained_first_move_matches_exact_bounded_least_squares(leonard):
     F, G, Phi, Gam = S.leonard_linear(leonard)
     N, lim = 12, S.LEONARD_LIMIT
-    mpc = S.LTVMPC(linear_function(F, G), S.MPCSettings(
+    mpc = LTVMPC(linear_function(F, G), MPCSettings(
         horizon=N, Ts=S.LEONARD_TS, Q=S.LEONARD_Q, R=S.LEONARD_R, u_min=-lim, u_max=lim,
         **TIGHT))
     x0 = np.array([0.0, 0.1, 1.5, 0.0, 0.15])
@@ -150,7 +152,7 @@ def test_infeasible_state_bound_falls_back_and_is_counted(leonard):
     # 1 m off a +-5 cm corridor: no input can bring x back by the next sample
     u = mpc.step(xr[0] + [0, 0, 1.0, 0, 0], xr, ur)
     assert mpc.last_fallback and mpc.stats.fallbacks == 1
-    assert "INFEASIBLE" in S.status_name(mpc.last_status)
+    assert "INFEASIBLE" in status_name(mpc.last_status)
     np.testing.assert_array_equal(u, u0)  # no plan yet: the (clipped) reference input
     u = mpc.step(xr[0] + [0, 0, 0.01, 0, 0], xr, ur)  # inside the corridor: solved again
     assert mpc.last_status == SOLVED and not mpc.last_fallback and mpc.stats.fallbacks == 1
@@ -194,7 +196,7 @@ def test_noise_plant_is_the_mpc_wrapper_plus_the_jump(leonard):
 
     mc = MonteCarlo(Leonard(leonard), Case(encoders=True, Ts=S.LEONARD_TS))
     cfg, d = mc.config(0.0, p=leonard.params)
-    F = S.rk4_step(S.leonard_dynamics(leonard), S.LEONARD_TS, 10)
+    F = rk4_step(S.leonard_dynamics(leonard), S.LEONARD_TS, 10)
     V = leonard.param("V")
     x = np.array([0.3, -0.4, 0.5, -0.2, 0.6])  # far from the line: nonlinear terms matter
     du, w = np.array([7.0, -3.0]), np.array([0.8, -1.3])
@@ -249,7 +251,7 @@ def test_homer_reduced_model_recovers_caster_rates(homer):
 def test_homer_mpc_keeps_voltage_limits_and_constraint_drift(homer):
     hf = S.homer_functions(homer)
     N = 8
-    traj = S.tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS)
+    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS)
     traj = traj.sample(traj.t[:115])  # acceleration to the cruise speed: the limits bind
     ref = S.homer_reference(homer, traj, hf, extra=N + 1)
     n = traj.t.size

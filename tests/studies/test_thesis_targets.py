@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 STUDIES = ROOT / "runtime" / "studies"
 SEEDS = Path("/work/shared/seeds")
-FILES = {"leonard": "thesis_leonard.json", "homer": "thesis_homer.json"}
+FILES = {"leonard": "leonard/thesis.json", "homer": "homer/thesis.json"}
 KINDS = {"table", "text", "figure", "parameter", "datasheet"}
 RELATIONS = {"=", "~", "<", "<=", ">", ">="}
 ID_RE = re.compile(r"^[A-Za-z0-9_]+(\.[A-Za-z0-9_]+)+$")

@@ -1,296 +1,37 @@
-"""HOMER's closed loop (thesis 001, Chapters IV-VII) in simulation, beside the thesis' claims.
-
-Parts (``python -m runtime report homer [--quick] [--only PART]``):
-
-``robustness``  Figs. 5 and 6: the 1.5 m circle (KWC 1, heading to the centre), true mass and
-                inertia 80..120 % of the controller's, Table II noise x0/1/2, latency 0 and
-                0.24 s (six periods of the 25 Hz controller), Table III gains, 100 runs per
-                combination; the latency models compared; constraint and energy drift over
-                one simulated hour; timings (compile, per run, all runs, the same loop in
-                Python step by step).
-``pd``, ``pid``  Figs. 10-17 simulated: the 1 m circle at KWC 0.5/0.75/1.0, 10 runs each, 50 Hz,
-                hardware PD gains (K_P 28, K_D 1) and Table IV PID gains.
-``tuning``      Ch. VI, Table IV: Ziegler-Nichols automated, ultimate gain K_U and period P_U of
-                the straight line and the spin found by simulation, then eq. 6.11.
-``frequency``   Ch. VII, Figs. 20 and 21: eq. 7.1 sinusoids on the line and the spin at KWC
-                0.75, acceleration truncated consistently (default) or naively (as the thesis).
-``ekf``         :mod:`runtime.studies.homer_ekf` (a colleague's module), when present.
-
-All numerics are :mod:`runtime.simulate` (one compiled closed-loop period, mapaccum over the
-horizon, map over runs), :mod:`runtime.trajectories` and :mod:`runtime.control`; this module
-sets up the thesis' cases and reads the results. Choices not fixed by the thesis are listed in
-:data:`ASSUMPTIONS` and in the report.
-"""
+"""The HOMER report: every thesis number beside ours."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from runtime import trajectories as tr
 from runtime.control import ziegler_nichols
-from runtime.model import GeneratedModel, load
-from runtime.simulate import ClosedLoop, Results, Run
+from runtime.simulate import Run
 
-__all__ = ["HomerStudy", "PARTS", "ASSUMPTIONS", "run_report", "robustness_grid", "growth_rate",
-           "oscillation_period", "ultimate_gain"]
-
-THESIS_FILE = Path(__file__).resolve().parent / "thesis_homer.json"
-PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf")
-GROUPS = ((0, 1), (2,))          # position (x, y) and orientation (psi) error norms
-MASS_KEYS = ("m1", "m2", "I", "J")
-WORKSPACE = 0.1                  # m / rad: a larger true error (10x the targets) leaves the workspace
-SATURATION_TIME = 1.0            # s on the voltage limit in a row: sits on the limit
-TUNING_WORKSPACE = 2.0           # P-only tuning runs lag far behind while stable
-GROUP_OF = {"fig10": "experiments", "fig12": "experiments", "fig14": "experiments", "fig15": "experiments",
-            "fig16": "experiments", "pid": "experiments"}  # report groups (one variant per group)
-SETTLE = 2.0                     # s simulated at rest after the reference ends
-ASSUMPTIONS = """\
-* Plant and controller: generated HOMER model; plant integrated with 4 RK4 substeps per control
-  period, input held; state [q, x_d, y_d, psi_d], caster rates from A(q) qd = 0.
-* The true mass *and* inertia (m1, m2, I, J) are scaled together by the mass/inertia factor; the
-  controller keeps the nominal values.
-* Measurements: the external pose and its rates (x, y, psi, x_d, y_d, psi_d) with Table II noise,
-  white per control period; caster angles and rates from the onboard encoders, noise-free and
-  current (not derived from the late pose rates through the constraint, which would mix a
-  0.24 s old velocity with current caster angles). Latency (default model ``stamped``): the pose
-  reaches the controller 0.24 s late and is compared with the reference at its own time stamp;
-  the feedforward q1dd_r is the current one.
-* Drive: the commanded wheel forces act, limited by the voltage limiter at the true speeds
-  (Ch. III.C). A run that leaves a 0.1 m / 0.1 rad error band (ten times the targets) or sits on
-  the voltage limit for 1 s in a row is counted as diverged; its errors still enter the means.
-* Start: at rest on the reference's first pose, casters aligned with the initial acceleration of
-  their pivots; 2 s simulated at rest after the reference ends.
-* Ch. V-VII experiments (simulated): 50 Hz controller (the hardware's f), Table II noise, no
-  latency (the onboard EKF predicts to the control time; the EKF part tests that), nominal plant.
-  The integral of the PID law is the sum of the 50 Hz samples (K_I as in eq. 6.11).
-"""
-
-
-# =========================================================================== the study setup
-@dataclass
-class HomerStudy:
-    """The model, the compiled loop and the thesis' constants.
-
-    Parameters
-    ----------
-    backend : {'c', 'sx'}
-        Compiled loop (default) or the SX virtual machine (tests).
-    cache : path, optional
-        Folder of compiled functions.
-    """
-
-    backend: str = "c"
-    cache: Path | str | None = None
-    model: GeneratedModel = field(init=False)
-    loop: ClosedLoop = field(init=False)
-    thesis: dict = field(init=False)
-
-    def __post_init__(self) -> None:
-        from runtime.report import load_thesis
-
-        self.model = load("homer")
-        self.loop = ClosedLoop(self.model, substeps=4, max_latency_steps=12, law="pid",
-                               error_groups=GROUPS, backend=self.backend, cache=self.cache)
-        self.thesis = load_thesis(THESIS_FILE)
-
-    def value(self, key: str) -> float:
-        """A thesis number by id (without the ``homer.`` prefix)."""
-        return float(self.thesis[f"homer.{key}"]["value"])
-
-    # ---- constants ---------------------------------------------------------------------
-    @property
-    def sigma(self) -> np.ndarray:
-        """Table II noise stds of [x, y, psi, x_d, y_d, psi_d]."""
-        v = self.value
-        return np.array([v("table2.xy"), v("table2.xy"), v("table2.psi"),
-                         v("table2.xy_rate"), v("table2.xy_rate"), v("table2.psi_rate")])
-
-    def gains_table3(self, latency: float) -> tuple[float, float]:
-        """(K_P, K_D) of Table III for the latency (0 or 0.24 s)."""
-        col = "zero_latency" if latency == 0 else "latency_0_24"
-        return self.value(f"table3.{col}.Kp"), self.value(f"table3.{col}.Kd")
-
-    def gains_pid(self) -> dict[str, np.ndarray]:
-        """Table IV PID gains as [xy, xy, psi] vectors."""
-        v = self.value
-        return {g: np.array([v(f"table4.xy.{g}"), v(f"table4.xy.{g}"), v(f"table4.psi.{g}")])
-                for g in ("Kp", "Ki", "Kd")}
-
-    def scaled(self, scale: float) -> dict[str, float]:
-        """Plant parameters with mass and inertia scaled by ``scale``."""
-        return {n: scale * self.model.param(n) for n in MASS_KEYS}
-
-    # ---- references --------------------------------------------------------------------
-    @staticmethod
-    def grid(duration: float, period: float) -> np.ndarray:
-        """Control instants covering the reference and the settling time at rest."""
-        return period * np.arange(int(math.ceil((duration + SETTLE) / period - 1e-9)) + 1)
-
-    @staticmethod
-    def stack(traj: tr.Trajectory) -> np.ndarray:
-        """``[q1, q1d, q1dd]`` rows of a trajectory (the loop's reference input)."""
-        return np.hstack([traj.q1, traj.q1d, traj.q1dd])
-
-    def start(self, traj: tr.Trajectory) -> np.ndarray:
-        """Initial q: the first reference pose, casters trailing their pivots' first motion."""
-        q1, a = traj.q1[0], traj.q1dd[0]
-        R = self.model.param("R")
-        phis = np.array([self.model.param(f"phi{i}") for i in (1, 2, 3)])
-        ang = q1[2] + phis
-        vx, vy = a[0] - a[2] * R * np.sin(ang), a[1] + a[2] * R * np.cos(ang)
-        return np.r_[q1, np.arctan2(vy, vx) - q1[2]]
-
-    def circle(self, radius: float, kwc: float, period: float, horizon: float | None = None) -> tr.Trajectory:
-        """Circle with heading to the centre; sampled at the control instants (plus settling)."""
-        T_end = tr.circle(radius, kwc, dt=1.0).info["t_end"]
-        return tr.circle(radius, kwc, t=self.grid(horizon or T_end, period))
-
-    def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], period: float,
-                 trace: bool = False, workspace: float = WORKSPACE) -> Results:
-        """Runs on one reference (or one per run, same grid), from its start at rest."""
-        trajs = [traj] if isinstance(traj, tr.Trajectory) else list(traj)
-        ref = self.stack(trajs[0]) if len(trajs) == 1 else np.stack([self.stack(t) for t in trajs])
-        return self.loop.simulate(self.start(trajs[0]), ref, runs, period=period, workspace=workspace,
-                                  saturation_time=SATURATION_TIME, trace=trace)
-
-
-# =========================================================================== robustness
-@dataclass(frozen=True)
-class Combination:
-    """One cell of Figs. 5-6: latency [s], noise multiple of Table II, true/model mass and inertia."""
-
-    latency: float
-    noise: float
-    mass: float
-
-
-def robustness_grid(quick: bool) -> tuple[list[Combination], int]:
-    """Combinations of Figs. 5-6 and runs per combination (100; quick: 4)."""
-    combos = [Combination(lat, n, s) for lat in (0.0, 0.24) for n in (0.0, 1.0, 2.0)
-              for s in (0.8, 0.9, 1.0, 1.1, 1.2)]
-    return combos, (4 if quick else 100)
-
-
-def robustness_runs(study: HomerStudy, combos: Sequence[Combination], n_runs: int, period: float = 0.04,
-                    latency_model: str = "stamped", seed: int = 0) -> list[Run]:
-    """The runs of the robustness study, combination after combination."""
-    runs = []
-    for ic, c in enumerate(combos):
-        Kp, Kd = study.gains_table3(c.latency)
-        steps = int(round(c.latency / period))
-        for i in range(n_runs):
-            runs.append(Run(Kp=Kp, Kd=Kd, plant=study.scaled(c.mass), sigma=c.noise * study.sigma,
-                            seed=(seed, ic, i), latency_steps=steps, latency_model=latency_model))
-    return runs
-
-
-def robustness_rows(combos: Sequence[Combination], n_runs: int, res: Results) -> list[dict[str, Any]]:
-    """One row per combination (the layout of report.json's ``robustness``)."""
-    rows = []
-    for ic, c in enumerate(combos):
-        sl = slice(ic * n_runs, (ic + 1) * n_runs)
-        pos, ori = res.error_max[sl, 0], res.error_max[sl, 1]
-        ddof = 1 if n_runs > 1 else 0
-        rows.append({"latency_s": c.latency, "noise_scale": c.noise, "mass_scale": c.mass, "runs": n_runs,
-                     "position_max_m_mean": float(pos.mean()), "position_max_m_std": float(pos.std(ddof=ddof)),
-                     "orientation_max_rad_mean": float(ori.mean()),
-                     "orientation_max_rad_std": float(ori.std(ddof=ddof)),
-                     "diverged": int(res.diverged[sl].sum())})
-    return rows
-
-
-# =========================================================================== Ziegler-Nichols
-def _extrema(e: np.ndarray) -> list[int]:
-    """Indices of the largest deviation from the mean between consecutive mean-crossings."""
-    x = np.asarray(e, float) - np.mean(e)
-    cross = np.nonzero(np.signbit(x[1:]) != np.signbit(x[:-1]))[0] + 1
-    return [a + int(np.argmax(np.abs(x[a:b]))) for a, b in zip(cross[:-1], cross[1:])]
-
-
-def _swings(t: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Times and half peak-to-peak amplitudes of consecutive extrema of an oscillation.
-
-    Extrema are taken between crossings of the mean; the difference of consecutive extrema
-    cancels any offset, so a decaying mean does not bias the amplitudes.
-    """
-    idx = _extrema(e)
-    if len(idx) < 2:
-        return np.zeros(0), np.zeros(0)
-    ext, te = e[idx], t[idx]
-    return 0.5 * (te[1:] + te[:-1]), 0.5 * np.abs(np.diff(ext))
-
-
-def growth_rate(t: np.ndarray, e: np.ndarray) -> float:
-    """Exponential growth rate [1/s] of an oscillation: slope of its log swing amplitude vs time.
-
-    > 0 grows (unstable), < 0 decays. Non-finite samples give ``+inf``; fewer than three swings
-    above rounding level (no oscillation, or one slower than the record) give NaN.
-    """
-    t, e = np.asarray(t, float), np.asarray(e, float)
-    if not np.all(np.isfinite(e)):
-        return math.inf
-    times, amps = _swings(t, e)
-    keep = amps > 1e-9 * amps.max(initial=0.0)  # below that: rounding noise, not the oscillation
-    times, amps = times[keep], amps[keep]
-    if times.size < 3:
-        return math.nan
-    return float(np.polyfit(times, np.log(amps), 1)[0])
-
-
-def oscillation_period(t: np.ndarray, e: np.ndarray) -> float:
-    """Mean period of an oscillation: twice the mean spacing of its extrema (NaN below 3 extrema)."""
-    t, e = np.asarray(t, float), np.asarray(e, float)
-    idx = _extrema(e)
-    if len(idx) < 3:
-        return math.nan
-    return float(2.0 * (t[idx[-1]] - t[idx[0]]) / (len(idx) - 1))
-
-
-def ultimate_gain(rate: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, n: int = 24,
-                  rounds: int = 3) -> tuple[float | None, np.ndarray, np.ndarray]:
-    """Smallest gain where the growth rate turns positive, by nested grids.
-
-    Parameters
-    ----------
-    rate : callable
-        Gains (array) -> growth rates (array), one batch per call; NaN (no oscillation left)
-        counts as stable, ``+inf`` as unstable.
-    lo, hi : float
-        Search range (log-spaced grids).
-    n, rounds : int
-        Grid size and refinements (each round searches the bracket found by the last one).
-
-    Returns
-    -------
-    (K_U or None, gains, rates)
-        ``None`` when the loop is unstable already at ``lo`` or stable up to ``hi``; the first
-        grid and its rates (for a figure).
-    """
-    def evaluate(g: np.ndarray) -> np.ndarray:
-        r = np.asarray(rate(g), float)
-        return np.where(np.isnan(r), -np.inf, r)  # no oscillation left: stable
-
-    gains = np.geomspace(lo, hi, n)
-    rates = evaluate(gains)
-    first = (gains, rates)
-    for level in range(rounds + 1):
-        up = np.nonzero(rates > 0)[0]
-        if up.size == 0 or up[0] == 0:
-            return None, *first
-        a, b, ra, rb = gains[up[0] - 1], gains[up[0]], rates[up[0] - 1], rates[up[0]]
-        if level < rounds:
-            inner = np.linspace(a, b, n)[1:-1]
-            gains, rates = np.r_[a, inner, b], np.r_[ra, evaluate(inner), rb]
-    if np.isfinite(ra) and np.isfinite(rb):
-        return float(a + (b - a) * (-ra) / (rb - ra)), *first
-    return float(0.5 * (a + b)), *first
+from .robustness import (
+    Combination,
+    robustness_grid,
+    robustness_rows,
+    robustness_runs,
+)
+from .setup import (
+    ASSUMPTIONS,
+    GROUP_OF,
+    PARTS,
+    TUNING_WORKSPACE,
+    WORKSPACE,
+    HomerStudy,
+)
+from .tuning import (
+    growth_rate,
+    oscillation_period,
+    ultimate_gain,
+)
 
 
 # =========================================================================== the report
@@ -770,13 +511,10 @@ class _Builder:
             "above f = sqrt(a_max / A) / (2 pi) (0.43 Hz for the spin at A = 0.02 rad): the anomaly the thesis "
             "attributes to the truncation (Ch. VII) is reproduced in kind, at a lower frequency."))
 
-    # ---- EKF (a colleague's module) -------------------------------------------------------------
+    # ---- EKF ------------------------------------------------------------------------------------
     def ekf(self) -> None:
-        """Hook: :func:`runtime.studies.homer_ekf.run` when the module exists."""
-        if importlib.util.find_spec("runtime.studies.homer_ekf") is None:
-            self.rep.add_section("EKF", "runtime/studies/homer_ekf.py is not present: part skipped.")
-            return
-        from runtime.studies import homer_ekf
+        """The latency study of :mod:`runtime.studies.homer.ekf`."""
+        from . import ekf as homer_ekf
 
         got = homer_ekf.run(self.out, quick=self.quick)
         for e in got.get("entries", []):
