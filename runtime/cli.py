@@ -34,7 +34,7 @@ def _report(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     if args.what == "mpc":
-        from . import bench_mpc
+        from .studies.mpc import bench as bench_mpc
 
         return bench_mpc.main(args.rest) or 0
     return 2

@@ -39,15 +39,15 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import casadi as ca
-
-from .jit import jit_options
-from .simulate import full_speeds
 import numpy as np
 import scipy.optimize
 import scipy.signal
 
 from runtime.estimation import SteadyStateKalman, steady_state_kalman
 from runtime.lti import as_matrix, as_vector
+
+from .jit import jit_options
+from .simulate import full_speeds
 
 __all__ = [
     "CompiledFunction",

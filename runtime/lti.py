@@ -208,29 +208,39 @@ def process_noise(Gamma_d: np.ndarray, W: np.ndarray, T: np.ndarray | None = Non
 
     Parameters
     ----------
-    Gamma_d : (n, p) array_like
-        Disturbance input matrix.
+    Gamma_d : (n, p) or (N, n, p) array_like
+        Disturbance input matrix, or a stack of them (a sweep).
     W : (p, p) or (p,) array_like
         Disturbance covariance, or its diagonal (variances).
-    T : (n, n) array_like, optional
-        State transform; identity when omitted.
+    T : (n, n) or (N, n, n) array_like, optional
+        State transform (one, or one per stacked ``Gamma_d``); identity when omitted.
 
     Returns
     -------
-    (n, n) numpy.ndarray
+    (n, n) or (N, n, n) numpy.ndarray
         Symmetric positive semi-definite ``Q``.
     """
-    Gamma_d = as_matrix("Gamma_d", Gamma_d)
-    n, p = Gamma_d.shape
+    G = np.asarray(Gamma_d, dtype=float)
+    if G.ndim == 3:
+        Gs = G
+    else:
+        Gs = as_matrix("Gamma_d", G)[None]
+    if not np.all(np.isfinite(Gs)):
+        raise ValueError("Gamma_d contains NaN or Inf")
+    n, p = Gs.shape[1:]
     W_arr = np.asarray(W, dtype=float)
     if W_arr.ndim == 1:
         W_arr = np.diag(W_arr)
     W_arr = as_matrix("W", W_arr, rows=p, psd=True)
-    Q = Gamma_d @ W_arr @ Gamma_d.T
     if T is not None:
-        T = as_matrix("T", T, rows=n, cols=n)
-        Q = T @ Q @ T.T
-    return 0.5 * (Q + Q.T)
+        Ta = np.asarray(T, dtype=float)
+        Ta = as_matrix("T", Ta, rows=n, cols=n)[None] if Ta.ndim != 3 else Ta
+        if Ta.shape[1:] != (n, n) or Ta.shape[0] not in (1, len(Gs)) or not np.all(np.isfinite(Ta)):
+            raise ValueError(f"T must be ({n}, {n}) or ({len(Gs)}, {n}, {n}) and finite, got {Ta.shape}")
+        Gs = Ta @ Gs
+    Q = Gs @ W_arr @ np.swapaxes(Gs, 1, 2)
+    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    return Q if G.ndim == 3 else Q[0]
 
 
 # --------------------------------------------------------------------------- structure

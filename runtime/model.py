@@ -29,6 +29,7 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+
 def _generated_root() -> Path:
     """The ``generated`` data package (installed or in the source tree)."""
     spec = importlib.util.find_spec("generated")

@@ -112,12 +112,12 @@ from functools import cached_property
 from typing import Callable, Literal
 
 import casadi as ca
-
-from .jit import jit_options
 import numpy as np
 import osqp
 import scipy.linalg
 import scipy.sparse as sp
+
+from .jit import jit_options
 
 __all__ = [
     "MPCSettings",

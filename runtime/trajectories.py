@@ -34,7 +34,6 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "Limits",
-    "TABLE_I",
     "TrapezoidProfile",
     "trapezoid_profile",
     "Sinusoid",
@@ -117,8 +116,6 @@ class Limits:
         return Limits(k * self.v, k * self.a, k * self.w, k * self.alpha)
 
 
-#: HOMER's kinematic limits, thesis Table I.
-TABLE_I = Limits(v=0.228, a=0.0571, w=0.596, alpha=0.149)
 
 
 # --------------------------------------------------------------------------- trapezoid
@@ -461,8 +458,8 @@ class Trajectory:
 def circle(
     radius: float,
     kwc: float = 1.0,
-    limits: Limits = TABLE_I,
     *,
+    limits: Limits,
     centre: ArrayLike = (0.0, 0.0),
     start_angle: float = 0.0,
     direction: int = 1,
@@ -483,7 +480,7 @@ def circle(
     kwc : float
         Kinematic Workspace Coefficient (> 0; > 1 allowed).
     limits : Limits
-        Unscaled limits; default HOMER's Table I.
+        Unscaled limits of the vehicle (required: a trajectory is only meaningful for one).
     centre : (2,) array_like
         Centre of the circle, m.
     start_angle : float
@@ -586,8 +583,8 @@ def _one_axis(
 def line(
     distance: float,
     kwc: float = 1.0,
-    limits: Limits = TABLE_I,
     *,
+    limits: Limits,
     angle: float = 0.0,
     start: ArrayLike = (0.0, 0.0, 0.0),
     perturbation: Sinusoid | None = None,
@@ -603,7 +600,7 @@ def line(
     kwc : float
         Kinematic Workspace Coefficient scaling ``limits.v`` and ``limits.a``.
     limits : Limits
-        Unscaled limits; default Table I.
+        Unscaled limits of the vehicle (required).
     angle : float
         Direction of travel from ``n1``, rad.
     start : (3,) array_like
@@ -632,8 +629,8 @@ def line(
 def spin(
     angle: float,
     kwc: float = 1.0,
-    limits: Limits = TABLE_I,
     *,
+    limits: Limits,
     start: ArrayLike = (0.0, 0.0, 0.0),
     perturbation: Sinusoid | None = None,
     dt: float | None = None,

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from runtime.control import (dlqr, dlyap, lqg_closed_loop, lqg_covariance, simulate_lqg,
-                             ziegler_nichols)
+from runtime.control import (
+    dlqr,
+    dlyap,
+    lqg_closed_loop,
+    lqg_covariance,
+    simulate_lqg,
+    ziegler_nichols,
+)
 from runtime.estimation import steady_state_kalman
 
 

@@ -17,7 +17,11 @@ import numpy as np
 import pytest
 
 import runtime
-from runtime.control_laws import SingularConfigurationError, computed_torque, damped_least_squares
+from runtime.control_laws import (
+    SingularConfigurationError,
+    computed_torque,
+    damped_least_squares,
+)
 from tests.oracles import homer_thesis as ho
 
 PHI = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])

@@ -17,6 +17,7 @@ from scipy.integrate import solve_ivp
 from runtime import ekf as E
 from runtime.estimation import kalman_update
 from runtime.studies.homer import ekf as H
+from runtime.studies.homer.setup import LIMITS
 from runtime.trajectories import circle
 
 ASYM = {"phi1": 0.2, "phi2": 2.3, "phi3": 4.0}
@@ -37,7 +38,7 @@ def filt(homer):
 
 def cruise_state(homer, t0=10.0):
     """A state on the 1.5 m circle at cruise speed, casters trailing."""
-    ref = circle(1.5, t=[t0])
+    ref = circle(1.5, t=[t0], limits=LIMITS)
     th = H.aligned_casters(ref.q1[0], ref.q1d[0], homer.p, homer.sx.param_names)
     return np.r_[ref.q1[0], th, ref.q1d[0]]
 
@@ -177,7 +178,7 @@ def simulate_truth(homer, runs: int, n_ticks: int, seed: int) -> dict:
     every 1/120 s and every control time, and the inputs applied."""
     rng = np.random.default_rng(seed)
     t0 = 10.0
-    ref = circle(1.5, t=t0 + np.arange(n_ticks * TICK + 1) / GRID)
+    ref = circle(1.5, t=t0 + np.arange(n_ticks * TICK + 1) / GRID, limits=LIMITS)
     x0 = cruise_state(homer, t0)
     X = np.tile(x0, (runs, 1))
     fmap = homer.f.map(runs)

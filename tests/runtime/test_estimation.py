@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from runtime.estimation import (covariance_history, kalman_predict, kalman_update,
-                                steady_state_kalman, steady_state_kalman_batch)
+from runtime.estimation import (
+    covariance_history,
+    kalman_predict,
+    kalman_update,
+    steady_state_kalman,
+    steady_state_kalman_batch,
+)
 from runtime.lti import c2d
 
 

@@ -7,8 +7,15 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 
-from runtime.lti import (c2d, ctrb, discretize_noise, obsv, process_noise, rank_drop_scan,
-                         rank_info)
+from runtime.lti import (
+    c2d,
+    ctrb,
+    discretize_noise,
+    obsv,
+    process_noise,
+    rank_drop_scan,
+    rank_info,
+)
 
 
 def vehicle_F(alpha: float, V: float, L_A: float) -> np.ndarray:

@@ -19,7 +19,13 @@ import scipy.linalg
 import scipy.optimize
 import scipy.sparse as sp
 
-from runtime.mpc import STATUS_NONFINITE_MODEL, LTVMPC, MPCSettings, rk4_step, run_closed_loop
+from runtime.mpc import (
+    LTVMPC,
+    STATUS_NONFINITE_MODEL,
+    MPCSettings,
+    rk4_step,
+    run_closed_loop,
+)
 
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 TIGHT = dict(eps_abs=1e-11, eps_rel=1e-11, polish=True, max_iter=50000)

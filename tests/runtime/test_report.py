@@ -7,8 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from runtime.report import (NOT_REPRODUCIBLE, Entry, Report, half_unit, judge, load_thesis,
-                            new_figure, rel_diff)
+from runtime.report import (
+    NOT_REPRODUCIBLE,
+    Entry,
+    Report,
+    half_unit,
+    judge,
+    load_thesis,
+    new_figure,
+    rel_diff,
+)
 
 
 # ------------------------------------------------------------------ rule

@@ -8,7 +8,10 @@ from scipy.integrate import cumulative_simpson
 from scipy.interpolate import BPoly
 
 from runtime import trajectories as tr
-from runtime.trajectories import TABLE_I, Limits, Sinusoid, Trajectory
+from runtime.trajectories import Limits, Sinusoid, Trajectory
+
+# A planar base's kinematic limits (HOMER's Table I values; any positive limits would do)
+TABLE_I = Limits(v=0.228, a=0.0571, w=0.596, alpha=0.149)
 
 EPS = 1e-5  # finite-difference half step, s
 TINY = 1e-12
@@ -71,7 +74,7 @@ def test_trapezoid_triangular_case():
     assert sd.max() == pytest.approx(p.v_peak, rel=1e-6)
     assert s[-1] == pytest.approx(d)
     # the line built on it reports the same peak speed
-    assert tr.line(d).peaks()["v"] == pytest.approx(np.sqrt(a * d), rel=1e-3)
+    assert tr.line(d, limits=TABLE_I).peaks()["v"] == pytest.approx(np.sqrt(a * d), rel=1e-3)
 
 
 def test_trapezoid_boundary_between_cases_is_continuous():
@@ -88,7 +91,7 @@ def test_trapezoid_boundary_between_cases_is_continuous():
 @pytest.mark.parametrize("kwc", [0.5, 0.75, 1.0, 1.4])
 @pytest.mark.parametrize("radius", [1.5, 1.0, 0.2])  # 0.2 m: the angular limits bind
 def test_circle_respects_scaled_limits(kwc, radius):
-    c = tr.circle(radius, kwc, dt=0.005)
+    c = tr.circle(radius, kwc, dt=0.005, limits=TABLE_I)
     lim = TABLE_I.scaled(kwc)
     pk = c.peaks()
     assert pk["v"] <= lim.v + TINY and pk["w"] <= lim.w + TINY and pk["alpha"] <= lim.alpha + TINY
@@ -102,16 +105,16 @@ def test_circle_respects_scaled_limits(kwc, radius):
 
 
 def test_circle_total_acceleration_mode():
-    c = tr.circle(1.0, 1.0, accel="total", dt=0.005)
+    c = tr.circle(1.0, 1.0, accel="total", dt=0.005, limits=TABLE_I)
     pk = c.peaks()
     assert pk["a"] <= TABLE_I.a + TINY
     # the tangential mode at r = 1 m exceeds the total bound (centripetal on top)
-    assert tr.circle(1.0, 1.0, dt=0.005).peaks()["a"] > 1.1 * TABLE_I.a
+    assert tr.circle(1.0, 1.0, dt=0.005, limits=TABLE_I).peaks()["a"] > 1.1 * TABLE_I.a
 
 
 def test_circle_thesis_case_duration():
     # r = 1.5 m at Table I: 2 pi r / v + v / a
-    c = tr.circle(1.5)
+    c = tr.circle(1.5, limits=TABLE_I)
     expected = 2 * np.pi * 1.5 / 0.228 + 0.228 / 0.0571
     assert c.info["t_end"] == pytest.approx(expected, rel=1e-12)
     assert c.duration == pytest.approx(45.33, abs=1e-9)  # 0.01 s grid reaching the end
@@ -120,7 +123,7 @@ def test_circle_thesis_case_duration():
 @pytest.mark.parametrize("direction", [1, -1])
 def test_circle_closes_at_rest_heading_at_centre(direction):
     centre, phi0, r = np.array([0.3, -0.7]), 2.5, 1.0
-    c = tr.circle(r, 0.75, centre=centre, start_angle=phi0, direction=direction)
+    c = tr.circle(r, 0.75, centre=centre, start_angle=phi0, direction=direction, limits=TABLE_I)
     start = centre + r * np.array([np.cos(phi0), np.sin(phi0)])
     np.testing.assert_allclose(c.q1[0, :2], start, atol=1e-14)
     np.testing.assert_allclose(c.q1[-1, :2], start, atol=1e-12)
@@ -138,8 +141,8 @@ def test_circle_closes_at_rest_heading_at_centre(direction):
 
 @pytest.mark.parametrize("accel", ["tangential", "total"])
 def test_circle_derivative_relations(accel):
-    info = tr.circle(1.0, accel=accel).info
-    e1, e2 = _fd_errors(lambda t: tr.circle(1.0, accel=accel, t=t), info["t_end"], info)
+    info = tr.circle(1.0, accel=accel, limits=TABLE_I).info
+    e1, e2 = _fd_errors(lambda t: tr.circle(1.0, accel=accel, t=t, limits=TABLE_I), info["t_end"], info)
     assert e1 < 1e-8 and e2 < 1e-8
 
 
@@ -148,12 +151,12 @@ def test_circle_derivative_relations(accel):
 
 def test_line_and_spin_limits_and_endpoints():
     start = np.array([1.0, 2.0, 0.3])
-    ln = tr.line(3.0, 1.3, angle=0.4, start=start)  # KWC > 1 allowed
+    ln = tr.line(3.0, 1.3, angle=0.4, start=start, limits=TABLE_I)  # KWC > 1 allowed
     pk = ln.peaks()
     assert pk["v"] == pytest.approx(1.3 * TABLE_I.v) and pk["a"] <= 1.3 * TABLE_I.a + TINY
     assert pk["w"] == 0.0 and np.all(ln.q1[:, 2] == 0.3)
     np.testing.assert_allclose(ln.q1[-1], start + 3.0 * np.array([np.cos(0.4), np.sin(0.4), 0.0]), atol=1e-12)
-    sp = tr.spin(-2 * np.pi, 0.5, start=start)
+    sp = tr.spin(-2 * np.pi, 0.5, start=start, limits=TABLE_I)
     pk = sp.peaks()
     assert pk["w"] == pytest.approx(0.5 * TABLE_I.w) and pk["alpha"] <= 0.5 * TABLE_I.alpha + TINY
     assert pk["v"] == 0.0 and sp.q1d[:, 2].max() <= 0.0  # negative angle: spins clockwise
@@ -161,7 +164,7 @@ def test_line_and_spin_limits_and_endpoints():
 
 
 def test_line_and_spin_derivative_relations():
-    for make in (lambda t: tr.line(2.0, 0.75, angle=1.0, t=t), lambda t: tr.spin(3.0, 0.75, t=t)):
+    for make in (lambda t: tr.line(2.0, 0.75, angle=1.0, t=t, limits=TABLE_I), lambda t: tr.spin(3.0, 0.75, t=t, limits=TABLE_I)):
         info = make(np.array([0.0])).info
         e1, e2 = _fd_errors(make, info["t_end"] + 1.0, info)
         assert e1 < 1e-8 and e2 < 1e-8
@@ -173,7 +176,7 @@ F, A = 0.5, 0.02  # Fig. 19: A omega^2 = 0.197 m/s^2, well above the 0.0571 limi
 
 
 def _line(sin=None, **kw):
-    return tr.line(12.0, 0.75, perturbation=sin, **kw)
+    return tr.line(12.0, 0.75, perturbation=sin, **kw, limits=TABLE_I)
 
 
 def test_sinusoid_frequency_and_amplitude_before_truncation():
@@ -234,7 +237,7 @@ def test_consistent_matches_plain_sinusoid_when_nothing_is_clipped():
 
 
 def test_spin_perturbation_uses_angular_limits():
-    sp = tr.spin(20.0, 0.75, perturbation=Sinusoid(0.5, 0.1, periods=3), dt=1e-3)
+    sp = tr.spin(20.0, 0.75, perturbation=Sinusoid(0.5, 0.1, periods=3), dt=1e-3, limits=TABLE_I)
     assert sp.peaks()["alpha"] == pytest.approx(TABLE_I.alpha, rel=1e-12)
     assert sp.info["t_off"] - sp.info["t_on"] == pytest.approx(6.0)
     assert sp.peaks()["w"] <= TABLE_I.w
@@ -250,7 +253,7 @@ def test_sinusoid_reports_peak_speed():
 
 def test_sinusoid_rejections():
     with pytest.raises(ValueError, match="period"):
-        tr.line(1.0, perturbation=Sinusoid(0.01, 0.001))  # cruise shorter than 100 s
+        tr.line(1.0, perturbation=Sinusoid(0.01, 0.001), limits=TABLE_I)  # cruise shorter than 100 s
     with pytest.raises(ValueError, match="period"):
         _line(Sinusoid(F, A, periods=1000))
     bads = (
@@ -268,7 +271,7 @@ def test_sinusoid_rejections():
 
 
 def test_sample_against_scipy_bpoly_oracle():
-    c = tr.circle(1.0, dt=0.2)  # coarse, so the interpolant really interpolates
+    c = tr.circle(1.0, dt=0.2, limits=TABLE_I)  # coarse, so the interpolant really interpolates
     tq = _random_times(c.t[-1], 300, seed=3)
     s = c.sample(tq)
     for k in range(3):
@@ -279,12 +282,12 @@ def test_sample_against_scipy_bpoly_oracle():
 
 
 def test_sample_is_exact_at_knots_and_close_to_closed_form():
-    c = tr.circle(1.5, dt=0.04)  # 25 Hz grid
+    c = tr.circle(1.5, dt=0.04, limits=TABLE_I)  # 25 Hz grid
     s = c.sample(c.t)
     for a, b in ((s.q1, c.q1), (s.q1d, c.q1d), (s.q1dd, c.q1dd)):
         np.testing.assert_array_equal(a, b)
     tq = _random_times(c.info["t_end"], 500, seed=4)
-    exact = tr.circle(1.5, t=tq)
+    exact = tr.circle(1.5, t=tq, limits=TABLE_I)
     assert np.abs(c.sample(tq).q1 - exact.q1).max() < 1e-6  # 1e-6 m: far below 0.3 mm noise
     assert np.abs(c.sample(tq).q1d - exact.q1d).max() < 1e-4
 
@@ -303,7 +306,7 @@ def test_sample_reproduces_cubic_motion_exactly():
 
 
 def test_sample_extrapolation():
-    c = tr.line(1.0, dt=0.05)
+    c = tr.line(1.0, dt=0.05, limits=TABLE_I)
     with pytest.raises(ValueError, match="outside"):
         c.sample([-0.1])
     out = c.sample([-0.5, c.t[-1] + 3.0], extrapolate="hold")
@@ -321,21 +324,21 @@ def test_sample_extrapolation():
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: tr.circle(-1.0),
-        lambda: tr.circle(0.0),
-        lambda: tr.circle(np.nan),
-        lambda: tr.circle(1.0, kwc=0.0),
-        lambda: tr.circle(1.0, kwc=np.nan),
-        lambda: tr.circle(1.0, centre=(0.0, np.inf)),
-        lambda: tr.circle(1.0, direction=0),
-        lambda: tr.circle(1.0, accel="radial"),
-        lambda: tr.circle(1.0, dt=-0.01),
-        lambda: tr.circle(1.0, t=[0.0, 0.0, 1.0]),
-        lambda: tr.circle(1.0, dt=0.01, t=[0.0, 1.0]),
-        lambda: tr.line(-1.0),
-        lambda: tr.line(1.0, start=(0.0, 0.0)),
-        lambda: tr.spin(0.0),
-        lambda: tr.spin(np.nan),
+        lambda: tr.circle(-1.0, limits=TABLE_I),
+        lambda: tr.circle(0.0, limits=TABLE_I),
+        lambda: tr.circle(np.nan, limits=TABLE_I),
+        lambda: tr.circle(1.0, kwc=0.0, limits=TABLE_I),
+        lambda: tr.circle(1.0, kwc=np.nan, limits=TABLE_I),
+        lambda: tr.circle(1.0, centre=(0.0, np.inf), limits=TABLE_I),
+        lambda: tr.circle(1.0, direction=0, limits=TABLE_I),
+        lambda: tr.circle(1.0, accel="radial", limits=TABLE_I),
+        lambda: tr.circle(1.0, dt=-0.01, limits=TABLE_I),
+        lambda: tr.circle(1.0, t=[0.0, 0.0, 1.0], limits=TABLE_I),
+        lambda: tr.circle(1.0, dt=0.01, t=[0.0, 1.0], limits=TABLE_I),
+        lambda: tr.line(-1.0, limits=TABLE_I),
+        lambda: tr.line(1.0, start=(0.0, 0.0), limits=TABLE_I),
+        lambda: tr.spin(0.0, limits=TABLE_I),
+        lambda: tr.spin(np.nan, limits=TABLE_I),
         lambda: tr.trapezoid_profile(1.0, 0.0, 1.0),
         lambda: tr.trapezoid_profile(1.0, 1.0, -1.0),
         lambda: Limits(0.2, 0.05, -0.5, 0.1),
@@ -343,8 +346,8 @@ def test_sample_extrapolation():
         lambda: Trajectory([0.0, 1.0], np.zeros((2, 2)), np.zeros((2, 3)), np.zeros((2, 3))),
         lambda: Trajectory([0.0, 1.0], [[0, 0, np.nan], [0, 0, 0]], np.zeros((2, 3)), np.zeros((2, 3))),
         lambda: Trajectory([1.0, 0.0], np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3))),
-        lambda: tr.line(1.0).sample([np.nan]),
-        lambda: tr.line(1.0).sample([0.1], extrapolate="linear"),
+        lambda: tr.line(1.0, limits=TABLE_I).sample([np.nan]),
+        lambda: tr.line(1.0, limits=TABLE_I).sample([0.1], extrapolate="linear"),
     ],
 )
 def test_bad_inputs_raise_value_error(call):
@@ -353,6 +356,6 @@ def test_bad_inputs_raise_value_error(call):
 
 
 def test_trajectory_arrays_are_read_only():
-    c = tr.line(1.0)
+    c = tr.line(1.0, limits=TABLE_I)
     with pytest.raises(ValueError):
         c.q1[0, 0] = 1.0

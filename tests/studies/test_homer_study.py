@@ -11,7 +11,6 @@ import pytest
 
 from runtime.simulate import Results, Run
 from runtime.studies import homer as H
-from runtime.studies.homer import report as HR
 from runtime.studies.homer import setup as HS
 
 ROW_KEYS = {"latency_s", "noise_scale", "mass_scale", "runs", "position_max_m_mean", "position_max_m_std",

@@ -17,9 +17,18 @@ import scipy.linalg
 
 from runtime.report import Report
 from runtime.studies import leonard as L
+from runtime.studies.leonard import (
+    BODY,
+    DEFAULT,
+    POS_A,
+    POS_B,
+    POS_S,
+    Case,
+    Leonard,
+    MonteCarlo,
+    Variant,
+)
 from runtime.studies.leonard import report as LR
-from runtime.studies.leonard import (BODY, DEFAULT, POS_A, POS_B, POS_S, Case, Leonard,
-                                     MonteCarlo, Variant)
 from tests.oracles import leonard_thesis as lt
 
 V = L.V_NOMINAL

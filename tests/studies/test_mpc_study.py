@@ -18,9 +18,10 @@ import scipy.linalg
 import scipy.optimize
 
 import runtime
-from runtime.studies import mpc as S
 from runtime import trajectories as tr
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
+from runtime.studies import mpc as S
+from runtime.studies.homer.setup import LIMITS
 
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 TIGHT = dict(eps_abs=1e-11, eps_rel=1e-11, polish=True, max_iter=50000, jit=False)
@@ -251,7 +252,7 @@ def test_homer_reduced_model_recovers_caster_rates(homer):
 def test_homer_mpc_keeps_voltage_limits_and_constraint_drift(homer):
     hf = S.homer_functions(homer)
     N = 8
-    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS)
+    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS, limits=LIMITS)
     traj = traj.sample(traj.t[:115])  # acceleration to the cruise speed: the limits bind
     ref = S.homer_reference(homer, traj, hf, extra=N + 1)
     n = traj.t.size

@@ -56,14 +56,16 @@ from runtime.model import GeneratedModel, load
 from runtime.report import DIFFERS, REPRODUCED, Entry, new_figure
 from runtime.trajectories import circle
 
+from .setup import LIMITS, table2_sigma, table3_gains
+
 __all__ = ["Sensing", "Gains", "ModelPieces", "model_pieces", "build_filter", "closed_loop", "RunResult", "run"]
 
 GRID = 600            # Hz, common grid of the controller (25 Hz) and pose sensors (120, 40 Hz)
 TICK = GRID // 25     # grid units per control period
 VICON_EVERY = GRID // 120
 IGPS_EVERY = GRID // 40
-TABLE_II = np.array([0.3e-3, 0.3e-3, math.radians(0.0167)])          # x, y, psi std
-TABLE_II_RATE = np.array([0.15e-3, 0.15e-3, math.radians(0.0083)])   # their rates
+TABLE_II = table2_sigma()[:3]       # x, y, psi std
+TABLE_II_RATE = table2_sigma()[3:]  # their rates
 ACCEL_PSD = np.array([1e-6, 1e-6, 4e-6])  # (m/s^2)^2/Hz, (rad/s^2)^2/Hz
 DIVERGED = 0.5        # m or rad: a tracking error this large ends a run as diverged
 SETTLE = 2.0          # s simulated after the reference has come to rest
@@ -100,7 +102,7 @@ class Gains:
         return f"Kp{self.Kp:g}_Kd{self.Kd:g}".replace(".", "_")
 
 
-LATENCY_GAINS, ZERO_LATENCY_GAINS = Gains(5.0, 4.5), Gains(10.0, 10.0)
+LATENCY_GAINS, ZERO_LATENCY_GAINS = Gains(*table3_gains(0.24)), Gains(*table3_gains(0.0))
 FEEDBACKS = ("late_state", "late_errors", "late_zero_jerk", "ekf", "zero_latency")
 ZJ_FREQ_HZ, ZJ_PHASE_DEG = 2.0, 20.0  # zero-jerk tuning of late_zero_jerk (module docstring)
 
@@ -325,10 +327,10 @@ def closed_loop(feedback: str, gains: Gains, seed: int = 0, *, sensing: Sensing 
     if feedback == "ekf" and ekf is None:
         ekf = build_filter(sensing, model=mdl)
     rng = np.random.default_rng(seed)
-    ref0 = circle(radius, kwc)
+    ref0 = circle(radius, kwc, limits=LIMITS)
     t_end = ref0.info["t_end"] + SETTLE if duration is None else float(duration)
     n_ticks = int(math.ceil(t_end * GRID / TICK)) + 1
-    ref = circle(radius, kwc, t=np.arange((n_ticks - 1) * TICK + 1) / GRID)  # on the grid
+    ref = circle(radius, kwc, t=np.arange((n_ticks - 1) * TICK + 1) / GRID, limits=LIMITS)  # on the grid
     q1, q1d, q1dd = ref.q1, ref.q1d, ref.q1dd
     x = np.r_[q1[0], aligned_casters(q1[0], ref0.q1dd[0], mdl.p, mdl.sx.param_names), q1d[0]]
     fb = _Feedback(feedback, mdl, sensing, rng, x, ekf)

@@ -22,6 +22,7 @@ from .robustness import (
 from .setup import (
     ASSUMPTIONS,
     GROUP_OF,
+    LIMITS,
     PARTS,
     TUNING_WORKSPACE,
     WORKSPACE,
@@ -239,7 +240,7 @@ class _Builder:
         st, T = self.st, 0.02
         kwcs = (st.value("experiment.kwc_0_5"), st.value("experiment.kwc_0_75"), st.value("experiment.kwc_1_0"))
         radius, n = st.value("experiment.circle_radius"), (3 if self.quick else int(st.value("experiment.runs")))
-        horizon = max(tr.circle(radius, k, dt=1.0).info["t_end"] for k in kwcs)
+        horizon = max(tr.circle(radius, k, dt=1.0, limits=LIMITS).info["t_end"] for k in kwcs)
         trajs = [st.circle(radius, k, T, horizon) for k in kwcs]
         pid = st.gains_pid()
         laws = {"pd": dict(Kp=st.value("pd_hardware.Kp"), Kd=st.value("pd_hardware.Kd")), "pid": pid}
@@ -323,8 +324,8 @@ class _Builder:
         """Ziegler-Nichols in simulation for the line and the spin, three plant/drive variants."""
         st = self.st
         T = 1.0 / st.value("pid.f")
-        line = tr.line(2.0, 1.0, dt=1.0)
-        spin = tr.spin(2 * np.pi, 1.0, dt=1.0)
+        line = tr.line(2.0, 1.0, dt=1.0, limits=LIMITS)
+        spin = tr.spin(2 * np.pi, 1.0, dt=1.0, limits=LIMITS)
         motions = {"xy": (line, 0), "psi": (spin, 2)}
         variants = {"force": ("force", 0), "backemf": ("voltage_open", 0), "backemf_delay": ("voltage_open", 1)}
         found: dict = {}

@@ -23,6 +23,37 @@ TUNING_WORKSPACE = 2.0           # P-only tuning runs lag far behind while stabl
 GROUP_OF = {"fig10": "experiments", "fig12": "experiments", "fig14": "experiments", "fig15": "experiments",
             "fig16": "experiments", "pid": "experiments"}  # report groups (one variant per group)
 SETTLE = 2.0                     # s simulated at rest after the reference ends
+
+
+def thesis_value(key: str) -> float:
+    """A thesis number of ``thesis.json`` by id (without the ``homer.`` prefix)."""
+    from runtime.report import load_thesis
+
+    return float(load_thesis(THESIS_FILE)[f"homer.{key}"]["value"])
+
+
+def table2_sigma() -> np.ndarray:
+    """Table II noise stds of [x, y, psi, x_d, y_d, psi_d]."""
+    xy, psi, xy_d, psi_d = (thesis_value(f"table2.{k}") for k in ("xy", "psi", "xy_rate", "psi_rate"))
+    return np.array([xy, xy, psi, xy_d, xy_d, psi_d])
+
+
+def table3_gains(latency: float) -> tuple[float, float]:
+    """(K_P, K_D) of Table III for the latency (0 or 0.24 s)."""
+    col = "zero_latency" if latency == 0 else "latency_0_24"
+    return thesis_value(f"table3.{col}.Kp"), thesis_value(f"table3.{col}.Kd")
+
+
+def kinematic_limits() -> tr.Limits:
+    """HOMER's kinematic limits, Table I (KWC = 1)."""
+    v, a, w, alpha = (thesis_value(f"table1.{k}") for k in
+                      ("velocity", "acceleration", "angular_velocity", "angular_acceleration"))
+    return tr.Limits(v=v, a=a, w=w, alpha=alpha)
+
+
+LIMITS = kinematic_limits()
+
+
 ASSUMPTIONS = """\
 * Plant and controller: generated HOMER model; plant integrated with 4 RK4 substeps per control
   period, input held; state [q, x_d, y_d, psi_d], caster rates from A(q) qd = 0.
@@ -80,14 +111,11 @@ class HomerStudy:
     @property
     def sigma(self) -> np.ndarray:
         """Table II noise stds of [x, y, psi, x_d, y_d, psi_d]."""
-        v = self.value
-        return np.array([v("table2.xy"), v("table2.xy"), v("table2.psi"),
-                         v("table2.xy_rate"), v("table2.xy_rate"), v("table2.psi_rate")])
+        return table2_sigma()
 
     def gains_table3(self, latency: float) -> tuple[float, float]:
         """(K_P, K_D) of Table III for the latency (0 or 0.24 s)."""
-        col = "zero_latency" if latency == 0 else "latency_0_24"
-        return self.value(f"table3.{col}.Kp"), self.value(f"table3.{col}.Kd")
+        return table3_gains(latency)
 
     def gains_pid(self) -> dict[str, np.ndarray]:
         """Table IV PID gains as [xy, xy, psi] vectors."""
@@ -121,8 +149,8 @@ class HomerStudy:
 
     def circle(self, radius: float, kwc: float, period: float, horizon: float | None = None) -> tr.Trajectory:
         """Circle with heading to the centre; sampled at the control instants (plus settling)."""
-        T_end = tr.circle(radius, kwc, dt=1.0).info["t_end"]
-        return tr.circle(radius, kwc, t=self.grid(horizon or T_end, period))
+        T_end = tr.circle(radius, kwc, dt=1.0, limits=LIMITS).info["t_end"]
+        return tr.circle(radius, kwc, t=self.grid(horizon or T_end, period), limits=LIMITS)
 
     def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], period: float,
                  trace: bool = False, workspace: float = WORKSPACE) -> Results:

@@ -48,7 +48,7 @@ class Leonard:
         self.model = model if model is not None else load("leonard")
         names = self.model.param_names
         self._ix = {n: names.index(n) for n in names}
-        self._const = {n: self.model.param(n) for n in ("m", "L", "W", "R", "N")}
+        self._const = {n: self.model.param(n) for n in ("m", "W", "R", "N")}
 
     # ---- configurations -----------------------------------------------------------------
     def params(self, c: np.ndarray, s: np.ndarray, b: np.ndarray | float = POS_B, *,
@@ -85,13 +85,14 @@ class Leonard:
     def gamma_d(self, P: np.ndarray, Ts: float, variant: Variant = DEFAULT) -> np.ndarray:
         """Process-noise input matrix of eq. 87 at the axle A, (N, 5, 2), w = [theta_G, theta_s].
 
-        ``beta = W / (2 J_A)`` (eq. 38) with ``J_A`` from eqs. 9-10; rows [ydot, phidot, x, y,
-        phi].  ``variant.process_noise == 'physical'`` flips the x-row (eq. 84, erratum L3).
+        ``beta = W / (2 J_A)`` (eq. 38) with ``J_A`` the yaw inertia about the axle (eqs. 9-10);
+        rows [ydot, phidot, x, y, phi].  ``variant.process_noise == 'physical'`` flips the x-row
+        (eq. 84, erratum L3).
         """
         Ts = float(Ts)
-        m, L, W, R = (self._const[k] for k in ("m", "L", "W", "R"))
-        LA, LB, V = (P[:, self._ix[k]] for k in ("L_A", "L_B", "V"))
-        J_A = m * (L**2 + W**2) / 12.0 + m * (LA - LB) ** 2
+        m, W, R = (self._const[k] for k in ("m", "W", "R"))
+        V = P[:, self._ix["V"]]
+        J_A = self.yaw_inertia_about_axle(P)
         beta = W / (2.0 * J_A)
         sy = np.full_like(V, GRAVITY * np.cos(AZIMUTH))
         sp = beta * m * GRAVITY * np.sin(AZIMUTH)
@@ -103,10 +104,16 @@ class Leonard:
                          axis=1)
         return np.stack([col_g, col_s], axis=2)
 
+    def yaw_inertia_about_axle(self, P: np.ndarray) -> np.ndarray:
+        """``J_A`` (N,): the generated mass matrix's yaw entry with the control point moved to A."""
+        at_axle = P.copy()
+        at_axle[:, self._ix["L_B"]] -= at_axle[:, self._ix["L_A"]]
+        at_axle[:, self._ix["L_A"]] = 0.0
+        return self.model.mass_matrix.batch(np.zeros(3), p=at_axle)[:, 2, 2]
+
     def process_noise(self, P: np.ndarray, Ts: float, variant: Variant = DEFAULT) -> np.ndarray:
         """``Q_C = T Gamma_d W Gamma_d^T T^T`` (Section 4.1.3), (N, 5, 5)."""
-        Gd = self.transfer(P) @ self.gamma_d(P, Ts, variant) * SIGMA_THETA
-        return Gd @ np.swapaxes(Gd, 1, 2)
+        return lti.process_noise(self.gamma_d(P, Ts, variant), SIGMA_THETA**2, self.transfer(P))
 
     def transfer(self, P: np.ndarray) -> np.ndarray:
         """State transformation A -> C: identity with ``T[2, 4] = -L_A``, (N, 5, 5)."""
@@ -258,7 +265,7 @@ class Leonard:
         K, _, _ = dlqr(Phi[0], Gam[0], Q1, Q2)
         kf = steady_state_kalman(Phi[0], H[0], Q[0], Rm)
         L = kf.K_filter if variant.estimator == "current" else kf.K_predictor
-        Gd = (self.transfer(P) @ self.gamma_d(P, case.Ts, variant))[0] * SIGMA_THETA
+        Gd = (self.transfer(P) @ self.gamma_d(P, case.Ts, variant))[0] * SIGMA_THETA  # Q = Gd Gd^T
         return {"p": P[0], "Phi": Phi[0], "Gamma": Gam[0], "H": H[0], "R": Rm, "Q": Q[0],
                 "K": K, "L": L, "Gd": Gd}
 

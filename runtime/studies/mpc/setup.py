@@ -7,15 +7,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.mpc import LTVMPC
+from runtime.studies.homer.setup import table3_gains
+from runtime.studies.leonard.setup import Q1, Q2
 
 LEONARD_TS = 0.2
 LEONARD_LIMIT = 24.0  # V, correction about the nominal voltage (module docstring)
-LEONARD_Q = np.diag([0.0, 50.0, 400.0, 0.01, 100.0])  # eq. 96, Q1
-LEONARD_R = np.diag([0.0017, 0.0017])  # eq. 96, Q2
+LEONARD_Q, LEONARD_R = Q1, Q2  # the LQR weights of eq. 96, as in the navigation study
 LEONARD_STATES = ("v", "phid", "x", "y", "phi")
 HOMER_TS = 0.04  # 25 Hz, the thesis' controller rate
 HOMER_SUBSTEPS = 4
-HOMER_GAINS = (10.0, 10.0)  # K_P, K_D of the zero-latency simulation (Table III)
+HOMER_GAINS = table3_gains(0.0)  # K_P, K_D of the zero-latency simulation (Table III)
 # HOMER MPC weights on [x, y, psi, theta1..3, xd, yd, psid] and the six wheel forces:
 # 1 mm / 1 mrad of pose error cost about as much as 3 N of force.
 HOMER_Q = np.diag([1e4, 1e4, 1e4, 0.0, 0.0, 0.0, 1e2, 1e2, 1e2])

@@ -55,15 +55,14 @@ import scipy.linalg
 from runtime import lti
 from runtime.model import load
 from runtime.mpc import LTVMPC, MPCSettings, status_name
+from runtime.studies.leonard.setup import Q1, Q2
 
 __all__ = ["BenchProblem", "RouteResult", "leonard_problem", "run_ours", "run_casadi_osqp",
            "run_do_mpc", "do_mpc_available", "compare", "main", "HORIZONS"]
 
 HORIZONS = (10, 20, 50, 100)
-Q1 = np.diag([0.0, 50.0, 400.0, 0.01, 100.0])  # thesis eq. 96
-Q2 = np.diag([0.0017, 0.0017])
 EPS = 1e-6  # OSQP tolerance of both OSQP routes
-TARGET_MEDIAN_S = 0.3e-3  # issue #6: ours at N = 50, linearization and QP assembly included
+TARGET_MEDIAN_S = 0.3e-3  # target for ours at N = 50, linearization and QP assembly included
 TARGET_SPEEDUP = 20.0  # ... and at least this much faster than do-mpc
 
 

@@ -1,4 +1,4 @@
-"""The MPC bench (runtime.bench_mpc): JSON schema and equal closed loops; never timings."""
+"""The MPC bench (runtime.studies.mpc.bench): JSON schema and equal closed loops; never timings."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from runtime import bench_mpc as B
+from runtime.studies.mpc import bench as B
 
 KEYS = {"N", "ours_median_s", "ours_p95_s", "casadi_osqp_median_s", "do_mpc_median_s",
         "max_trajectory_difference"}
