@@ -74,7 +74,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
                         {"cse": True})
         out.append(Emitted(f, doc))
 
-    add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) (eqs. 2.31-2.33 for HOMER).")
+    add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.")
     if m:
         add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.")
         add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.")
@@ -107,6 +107,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
             Fm, Gm = SympyToCasADi(sig.base).matrices([lin.F, lin.G])
             add(f"linear_model{suffix}", [("p", p)], [("F", Fm), ("G", Gm)],
                 f"Linearization about the nominal trajectory, states {[str(s) for s in lin.states]}.")
+            (u0,) = SympyToCasADi(sig.base).matrices([sp.Matrix(lin.nominal_inputs)])
+            add(f"nominal_input{suffix}", [("p", p)], [("u0", u0)],
+                "Inputs that hold the nominal trajectory steady (the linearization point).")
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
         names = list(lin.outputs)
@@ -274,7 +277,8 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],
                        "file": f"{e.function.name()}.casadi"} for e in funcs],
         "linearization": {mode: {"states": [str(s) for s in lin.states],
-                                 "nominal_inputs": [str(v) for v in lin.nominal_inputs]}
+                                 "function": "linear_model" + ("" if mode == "torque" else "_motor"),
+                                 "nominal_input": "nominal_input" + ("" if mode == "torque" else "_motor")}
                           for mode, lin in sorted(d.linear.items())},
         "methods": sorted({meth for meth, _ in d.equations}),
         "methods_skipped": d.skipped,

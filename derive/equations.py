@@ -125,8 +125,7 @@ def sample_states(model: Model, rng: np.random.Generator, count: int) -> list[di
     sym = Symbols.of(model)
     A = sym.plain(model, model.constraint_rows())
     A_fn = sp.lambdify([sym.q, model.param_symbols], A, "numpy")
-    ind = [model.qd.index(v) for v in model.independent_speeds] if model.constraints else list(range(len(model.q)))
-    dep = [i for i in range(len(model.q)) if i not in ind]
+    ind, dep = model.speed_indices()
     names = [p.name for p in model.parameters]
     exact = [{}] + list(model.crosscheck_parameters)  # the defaults and the declared sets, unperturbed
     samples = []

@@ -35,8 +35,7 @@ def dependent_speed_map(model: Model, sym: Symbols) -> dict:
     if not model.constraints:
         return {}
     A = sym.plain(model, model.constraint_rows())
-    ind = [model.qd.index(v) for v in model.independent_speeds]
-    dep = [i for i in range(len(model.q)) if i not in ind]
+    ind, dep = model.speed_indices()
     nu = sp.Matrix([sym.qd[i] for i in ind])
     qd_dep = -A[:, dep].LUsolve(A[:, ind] * nu)
     return {sym.qd[i]: sp.simplify(e) for i, e in zip(dep, qd_dep)}
@@ -49,7 +48,7 @@ def linearize(model: Model, eqs: Equations) -> LinearModel:
         raise ModelError(f"model {model.name!r} declares no nominal trajectory to linearize about")
     sym = Symbols.of(model)
     states = [sym.plain(model, s) for s in lin.states]
-    ind = [model.qd.index(v) for v in model.independent_speeds] if model.constraints else list(range(len(model.q)))
+    ind, _ = model.speed_indices()
     expected = set(sym.q) | {sym.qd[i] for i in ind}
     if set(states) != expected or len(states) != len(expected):
         raise ModelError(f"model {model.name!r}: linearization states must be the coordinates and the independent "

@@ -256,6 +256,15 @@ class Model:
         ind = set(self.independent_speeds)
         return [v for v in self.qd if v not in ind]
 
+    def speed_indices(self) -> tuple[list[int], list[int]]:
+        """Indices in ``qd`` of the independent and of the dependent speeds.
+
+        Without constraints every speed is independent.
+        """
+        n = len(self.q)
+        ind = [self.qd.index(v) for v in self.independent_speeds] if self.constraints else list(range(n))
+        return ind, [i for i in range(n) if i not in ind]
+
     @property
     def param_symbols(self) -> list[sp.Symbol]:
         return [p.symbol for p in self.parameters]

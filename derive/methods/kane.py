@@ -23,8 +23,7 @@ def derive(model: Model, mode: str) -> Equations:
     to_u = {model.q[i].diff(T, 2): u[i].diff(T) for i in range(n)}
     to_u.update({model.q[i].diff(T): u[i] for i in range(n)})
     kd = [model.q[i].diff(T) - u[i] for i in range(n)]
-    ind = [model.qd.index(v) for v in model.independent_speeds] if model.constraints else list(range(n))
-    dep = [i for i in range(n) if i not in ind]
+    ind, dep = model.speed_indices()
     A = model.constraint_rows()
     vel_con = list((A * sp.Matrix(u)).subs(to_u)) if A.rows else None
     loads = []

@@ -39,6 +39,8 @@ extern "C" {
 #define casadi_f15 CASADI_PREFIX(f15)
 #define casadi_f16 CASADI_PREFIX(f16)
 #define casadi_f17 CASADI_PREFIX(f17)
+#define casadi_f18 CASADI_PREFIX(f18)
+#define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
@@ -2305,8 +2307,88 @@ CASADI_SYMBOL_EXPORT int linear_model_work_bytes(casadi_int *sz_arg, casadi_int*
   return 0;
 }
 
-/* linear_model_motor:(p[14])->(F[5x5],G[5x2]) */
+/* nominal_input:(p[14])->(u0[2]) */
 static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0;
+  a0=0.;
+  if (res[0]!=0) res[0][0]=a0;
+  if (res[0]!=0) res[0][1]=a0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f15(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_n_out(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_real nominal_input_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "u0";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s6;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* linear_model_motor:(p[14])->(F[5x5],G[5x2]) */
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25;
@@ -2439,7 +2521,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int linear_model_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f15(arg, res, iw, w, mem);
+  return casadi_f16(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int linear_model_motor_checkout(void) {
@@ -2511,8 +2593,101 @@ CASADI_SYMBOL_EXPORT int linear_model_motor_work_bytes(casadi_int *sz_arg, casad
   return 0;
 }
 
+/* nominal_input_motor:(p[14])->(u0[2]) */
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3;
+  a0=arg[0]? arg[0][13] : 0;
+  a1=arg[0]? arg[0][7] : 0;
+  a0=(a0*a1);
+  a1=arg[0]? arg[0][3] : 0;
+  a0=(a0/a1);
+  a1=arg[0]? arg[0][9] : 0;
+  a0=(a0/a1);
+  a2=arg[0]? arg[0][8] : 0;
+  a3=arg[0]? arg[0][12] : 0;
+  a2=(a2*a3);
+  a3=arg[0]? arg[0][10] : 0;
+  a3=(a3*a1);
+  a2=(a2+a3);
+  a0=(a0*a2);
+  if (res[0]!=0) res[0][0]=a0;
+  if (res[0]!=0) res[0][1]=a0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f17(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_motor_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_motor_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_motor_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_motor_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_motor_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_motor_n_out(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_real nominal_input_motor_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_motor_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_motor_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "u0";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_motor_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_motor_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s6;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_motor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_motor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
 /* output_matrix:(p[14])->(H_gps[2x5],H_enc[4x5]) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4;
   a0=0.;
   if (res[0]!=0) res[0][0]=a0;
@@ -2558,7 +2733,7 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int output_matrix(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f16(arg, res, iw, w, mem);
+  return casadi_f18(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int output_matrix_checkout(void) {
@@ -2631,7 +2806,7 @@ CASADI_SYMBOL_EXPORT int output_matrix_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* constraint_force:(q[3],qd[3],u[2],p[14])->(lam) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24;
@@ -2768,7 +2943,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f17(arg, res, iw, w, mem);
+  return casadi_f19(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force_checkout(void) {

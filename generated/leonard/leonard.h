@@ -287,6 +287,24 @@ int linear_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *
 #define linear_model_SZ_RES 2
 #define linear_model_SZ_IW 0
 #define linear_model_SZ_W 0
+int nominal_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int nominal_input_checkout(void);
+void nominal_input_release(int mem);
+void nominal_input_incref(void);
+void nominal_input_decref(void);
+casadi_int nominal_input_n_in(void);
+casadi_int nominal_input_n_out(void);
+casadi_real nominal_input_default_in(casadi_int i);
+const char* nominal_input_name_in(casadi_int i);
+const char* nominal_input_name_out(casadi_int i);
+const casadi_int* nominal_input_sparsity_in(casadi_int i);
+const casadi_int* nominal_input_sparsity_out(casadi_int i);
+int nominal_input_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int nominal_input_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define nominal_input_SZ_ARG 1
+#define nominal_input_SZ_RES 1
+#define nominal_input_SZ_IW 0
+#define nominal_input_SZ_W 0
 int linear_model_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int linear_model_motor_checkout(void);
 void linear_model_motor_release(int mem);
@@ -305,6 +323,24 @@ int linear_model_motor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi
 #define linear_model_motor_SZ_RES 2
 #define linear_model_motor_SZ_IW 0
 #define linear_model_motor_SZ_W 0
+int nominal_input_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int nominal_input_motor_checkout(void);
+void nominal_input_motor_release(int mem);
+void nominal_input_motor_incref(void);
+void nominal_input_motor_decref(void);
+casadi_int nominal_input_motor_n_in(void);
+casadi_int nominal_input_motor_n_out(void);
+casadi_real nominal_input_motor_default_in(casadi_int i);
+const char* nominal_input_motor_name_in(casadi_int i);
+const char* nominal_input_motor_name_out(casadi_int i);
+const casadi_int* nominal_input_motor_sparsity_in(casadi_int i);
+const casadi_int* nominal_input_motor_sparsity_out(casadi_int i);
+int nominal_input_motor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int nominal_input_motor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define nominal_input_motor_SZ_ARG 1
+#define nominal_input_motor_SZ_RES 1
+#define nominal_input_motor_SZ_IW 0
+#define nominal_input_motor_SZ_W 0
 int output_matrix(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int output_matrix_checkout(void);
 void output_matrix_release(int mem);

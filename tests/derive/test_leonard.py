@@ -128,3 +128,23 @@ def test_linear_model_equals_finite_differences_of_generated_nonlinear_model(leo
     Jx[3, 0] = 1.0
     np.testing.assert_allclose(Jx, F, atol=1e-6)
     np.testing.assert_allclose(Ju, G, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["torque", "motor"])
+def test_nominal_input_holds_the_straight_line(mode):
+    """The emitted nominal input keeps the straight line at V steady (zero accelerations),
+    for the defaults and for other parameters, and is what the manifest names."""
+    import runtime
+
+    m = runtime.load("leonard")
+    suffix = "" if mode == "torque" else "_motor"
+    assert m.manifest["linearization"][mode]["nominal_input"] == "nominal_input" + suffix
+    for over in ({}, {"V": 2.0, "m": 70.0, "k_E": 0.5}):
+        p = m.param_vector(over)
+        V = p[m.param_names.index("V")]
+        u0 = getattr(m, "nominal_input" + suffix)(p)
+        qdd = getattr(m, "forward_dynamics" + suffix)(np.zeros(3), [0.0, V, 0.0], u0, p)
+        scale = np.abs(getattr(m, "forward_dynamics" + suffix)(np.zeros(3), [0.0, V, 0.0], u0 + 1.0, p)).max()
+        assert np.abs(qdd).max() <= 1e-12 * max(scale, 1.0)
+        if mode == "torque":
+            assert np.all(u0 == 0)  # no friction in the torque model: coasting holds V

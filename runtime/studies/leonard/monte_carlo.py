@@ -117,12 +117,8 @@ class MonteCarlo:
         return np.concatenate(cols), d
 
     def nominal_voltage(self, p: np.ndarray) -> np.ndarray:
-        """Equal voltages that hold the nominal speed (qdd is affine in u)."""
-        f = self.study.model.forward_dynamics_motor
-        qd = np.array([0.0, p[self.study._ix["V"]], 0.0])
-        a0 = f(np.zeros(3), qd, np.zeros(2), p)[1]
-        a1 = f(np.zeros(3), qd, np.ones(2), p)[1]
-        return np.full(2, -a0 / (a1 - a0))
+        """Equal voltages that hold the nominal speed (the generated ``nominal_input_motor``)."""
+        return self.study.model.nominal_input_motor(p)
 
     def _unpack(self, cfg: ca.SX) -> dict[str, ca.SX]:
         out, k = {}, 0

@@ -67,14 +67,8 @@ def leonard_linear(model: GeneratedModel, Ts: float = LEONARD_TS, p=None):
 
 
 def leonard_nominal_voltage(model: GeneratedModel, p=None) -> np.ndarray:
-    """Equal voltages that hold the nominal speed ``V`` on the straight line."""
-    pv = _leonard_params(model, p)
-    V = pv[model.param_names.index("V")]
-    f = leonard_dynamics(model, pv)
-    z = np.array([V, 0.0, 0.0, 0.0, 0.0])
-    a0 = float(f(z, np.zeros(2))[0])
-    a1 = float(f(z, np.ones(2))[0])
-    return np.full(2, -a0 / (a1 - a0))
+    """Equal voltages that hold the nominal speed ``V`` on the straight line (generated)."""
+    return model.nominal_input_motor(_leonard_params(model, p))
 
 
 def _smooth_step(tau: np.ndarray) -> tuple[np.ndarray, ...]:
