@@ -1,10 +1,10 @@
 """Load a generated model and call its functions from numpy, fast, without SymPy.
 
-``load("leonard")`` reads ``generated/leonard/manifest.json``, checks it (format version, CasADi
+``load(name)`` reads ``generated/<name>/manifest.json``, checks it (format version, CasADi
 version, file hashes, and staleness against ``derive/`` when the sources are present) and
 returns a :class:`GeneratedModel` whose methods are the generated functions::
 
-    model = runtime.load("leonard")
+    model = runtime.load(name)                          # a folder of generated/
     qdd = model.forward_dynamics(q, qd, u)              # p omitted: defaults
     qdd = model.forward_dynamics(q, qd, u, {"m": 90.0})  # overrides by name
     F, G = model.linear_model()                          # several outputs: a tuple
