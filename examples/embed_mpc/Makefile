@@ -1,0 +1,41 @@
+# Leonard's lane change in plain C: the exported MPC controller against the generated model.
+#   make                        -> export, build and run (prints the trajectory, then one JSON line)
+#   make build                  -> only build $(OUT)
+#   make HORIZON=20 STEPS=100   -> another horizon / run length (own build folder)
+#   make OUT=/tmp/x BUILD=/tmp/b CFLAGS=...   (what tests/test_embed_mpc.py does)
+# Exporting needs the project's Python (make .venv/.eomc-installed at the root); the program
+# itself needs only a C99 compiler, libc and libm.
+ROOT    := ../..
+PY      ?= $(ROOT)/.venv/bin/python
+GEN     ?= $(ROOT)/generated/leonard
+HORIZON ?= 50
+STEPS   ?= 150
+BUILD   ?= build/N$(HORIZON)_S$(STEPS)
+OUT     ?= $(BUILD)/lane_change
+CC      := gcc
+CFLAGS  ?= -O3 -std=c99 -Wall -Werror
+LDLIBS  ?= -lm
+CTRL    := $(BUILD)/controller
+PYSRC   := export.py $(wildcard $(ROOT)/runtime/*.py $(ROOT)/runtime/*/*.py $(ROOT)/runtime/*/*/*.py)
+
+.PHONY: all build run clean
+
+all: run
+
+build: $(OUT)
+
+$(BUILD)/exported: $(PYSRC) $(GEN)/leonard.c
+	$(PY) export.py --horizon $(HORIZON) --steps $(STEPS) --out $(BUILD)
+	@touch $@
+
+$(CTRL)/libmpc.a: $(BUILD)/exported
+	$(MAKE) -s -C $(CTRL) CC=$(CC) CFLAGS="$(CFLAGS)" libmpc.a
+
+$(OUT): main.c $(CTRL)/libmpc.a $(GEN)/leonard.c $(GEN)/leonard.h
+	$(CC) $(CFLAGS) -I$(GEN) -I$(CTRL) -I$(BUILD) -o $@ main.c $(GEN)/leonard.c $(CTRL)/libmpc.a $(LDLIBS)
+
+run: $(OUT)
+	$(OUT)
+
+clean:
+	rm -rf build
