@@ -1,0 +1,266 @@
+"""The exported C controller (runtime.mpc_export) takes the Python controller's steps.
+
+* examples/embed_mpc (built with -Wall -Werror): Leonard's 3.5 m lane change closed loop in C
+  against the generated model; the trajectory, statuses and OSQP iterations equal those of
+  ``runtime.mpc`` on the same settings and warm start.
+* The generic replay tool of an export feeds the Python run's states and references to
+  ``mpc_step``: HOMER's circle with the voltage rows, the infeasible and the max-iterations
+  cases (fallbacks and statuses as in Python), a rejected non-finite input; no heap
+  allocation inside ``mpc_step`` (counted through ``-Wl,--wrap=malloc``) and none referenced
+  by the controller library at all (``nm``).
+
+Solver tolerance. Both sides run OSQP's same iterations (asserted: equal status and
+iteration count at every step), so they agree far better than OSQP promises, but the bound
+the comparison uses is what OSQP certifies for one accepted solution: with the fixed
+equilibration (``z = D zh``, cost factor ``c``) OSQP stops when the dual residual of the
+equilibrated QP is below ``eps_d = eps_abs + eps_rel * max(1, |qh|_inf)``; along an input
+``u_i`` the equilibrated objective has curvature at least ``2 c D_i^2 lambda_min(R)``, so
+``|u_i - u_i*| <= eps_d / (2 c D_i lambda_min(R))`` and two accepted solutions differ by at
+most twice that. States: each period the plant moves by at most ``|B|_inf`` times the input
+difference (``B`` the stage input matrices), summed over the run (no credit taken for the
+closed loop's contraction).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import runtime
+from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop, status_name
+from runtime.mpc_export import export_c
+from runtime.studies import mpc as S
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "embed_mpc"
+CFLAGS = "-O2 -std=c99 -Wall -Werror"
+HORIZON, STEPS = 50, 60  # the lane change runs from 2 s to 5 s; 60 steps = 12 s
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None,
+                                reason="needs gcc and make")
+
+
+def solver_tolerance(mpc: LTVMPC) -> tuple[float, float]:
+    """``(tol_u, tol_x_per_step)`` from OSQP's eps settings (module docstring)."""
+    s, L = mpc.settings, mpc.layout
+    c = mpc._cD[0] / mpc._D[0]
+    D_u = mpc._D[L.ucol:].min()
+    eps_d = s.eps_abs + s.eps_rel * max(1.0, np.abs(mpc._qh).max())
+    tol_u = 2.0 * eps_d / (2.0 * c * D_u * np.linalg.eigvalsh(s.R).min())
+    B = mpc.current_stage_data().B
+    return tol_u, tol_u * np.abs(B).sum(axis=2).max()
+
+
+def _build(folder: Path, target: str = "mpc_replay") -> Path:
+    res = subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={CFLAGS}", target],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return folder / target
+
+
+# --------------------------------------------------------------------------- lane change
+
+
+@pytest.fixture(scope="module")
+def leonard():
+    return runtime.load("leonard")
+
+
+@pytest.fixture(scope="module")
+def lane_change(tmp_path_factory, leonard):
+    """The example's C run and the Python run of the same controller."""
+    build = tmp_path_factory.mktemp("embed_mpc")
+    out = build / "lane_change"
+    res = subprocess.run(["make", "-s", "-C", str(EXAMPLE), f"PY={sys.executable}",
+                          f"BUILD={build}", f"OUT={out}", f"HORIZON={HORIZON}",
+                          f"STEPS={STEPS}", f"CFLAGS={CFLAGS}", "build"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "warning" not in res.stderr, res.stderr
+    run = subprocess.run([str(out)], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.strip().splitlines()
+    ref = S.leonard_reference(leonard, "lane_change", STEPS + HORIZON + 1)
+    mpc = S.leonard_mpc(leonard, HORIZON, jit=False)
+    plant = rk4_step(S.leonard_dynamics(leonard), S.LEONARD_TS, 10)
+    py = run_closed_loop(mpc, plant, ref.x[0], STEPS, ref.x, ref.u)
+    return lines, py, mpc, ref, build
+
+
+def test_example_prints_trajectory_and_one_json_line(lane_change):
+    lines, py, _, ref, _ = lane_change
+    assert len(lines) == STEPS + 2 and all(l.startswith("step ") for l in lines[:-1])
+    summary = json.loads(lines[-1])
+    assert list(summary) == ["median_us", "p99_us", "max_cross_track_m", "steps"]
+    assert summary["steps"] == STEPS
+    assert 0 < summary["median_us"] <= summary["p99_us"]
+    assert summary["max_cross_track_m"] == pytest.approx(
+        np.abs(S.cross_track(py.x, ref)).max(), abs=1e-6)
+
+
+def test_example_matches_python_controller(lane_change):
+    lines, py, mpc, ref, _ = lane_change
+    rows = [l.split() for l in lines[:-1]]
+    z = np.array([[float(v) for v in r[3:8]] for r in rows])
+    u = np.array([[float(v) for v in r[8:10]] for r in rows[:-1]])
+    assert [r[10] for r in rows[:-1]] == [status_name(s) for s in py.status]
+    assert [int(r[11]) for r in rows[:-1]] == py.iterations.tolist()  # the same OSQP path
+    assert not py.fallback.any() and all(r[12] == "0" for r in rows[:-1])
+    tol_u, tol_x = solver_tolerance(mpc)
+    assert tol_u < 5.0  # the bound means something against +-24 V
+    np.testing.assert_allclose(u, py.u, rtol=0, atol=tol_u)
+    np.testing.assert_allclose(z, py.x, rtol=0, atol=tol_x * STEPS)
+    # rounding, not the solver's tolerance, separates the two runs (same iterations)
+    assert np.abs(u - py.u).max() < 1e-3 * tol_u
+    # the lane change really happened in C: the car ends 3.5 m over, on the reference
+    ct = np.array([float(r[13]) for r in rows[:-1]])
+    assert abs(z[-1, 2] - ref.x[STEPS, 2]) < 0.01 and np.abs(ct).max() > 0.01
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def _replay(mpc: LTVMPC, folder: Path, X: np.ndarray, xr: np.ndarray, ur: np.ndarray,
+            bad_step: int | None = None) -> tuple[np.ndarray, list[list[str]], int]:
+    """Export ``mpc`` (set up at step 0's data), replay the states, parse the output."""
+    N = mpc.layout.N
+    mpc.setup(X[0], xr[:N + 1], ur[:N])
+    export_c(mpc, folder)
+    tool = _build(folder)
+    lines = []
+    for k in range(X.shape[0]):
+        row = np.concatenate([X[k], xr[k:k + N + 1].ravel(), ur[k:k + N].ravel()])
+        if k == bad_step:
+            row = row.copy()
+            row[mpc.layout.nx + 3] = np.nan
+        lines.append(" ".join(repr(float(v)) for v in row))
+    res = subprocess.run([str(tool)], input="\n".join(lines) + "\n", capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    out = [l.split() for l in res.stdout.strip().splitlines()]
+    assert out[-2] == ["steps", str(X.shape[0])]
+    assert out[-1][0] == "allocations"
+    nu = mpc.layout.nu
+    u = np.array([[float(v) for v in r[:nu]] for r in out[:-2]])
+    return u, [r[nu:] for r in out[:-2]], int(out[-1][1])
+
+
+def _python_steps(make_mpc, X, xr, ur):
+    """Inputs, statuses, iterations, fallback flags of a fresh controller on the states X."""
+    mpc = make_mpc()
+    N = mpc.layout.N
+    u, info = [], []
+    for k in range(X.shape[0]):
+        u.append(mpc.step(X[k], xr[k:k + N + 1], ur[k:k + N]))
+        info.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
+    return np.array(u), info
+
+
+def _assert_same_steps(u_c, info_c, u_py, info_py, tol_u):
+    assert [(int(r[1]), int(r[2]), int(r[3])) for r in info_c] == info_py
+    assert [int(r[0]) for r in info_c] == [f for _, _, f in info_py]  # return: 1 = fallback
+    np.testing.assert_allclose(u_c, u_py, rtol=0, atol=tol_u)
+
+
+def test_homer_voltage_rows_replay(tmp_path):
+    homer = runtime.load("homer")
+    hf = S.homer_functions(homer)
+    N = 8
+    traj = S.tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS)
+    traj = traj.sample(traj.t[:115])  # the acceleration: the voltage rows bind
+    ref = S.homer_reference(homer, traj, hf, extra=N + 1)
+    n = traj.t.size
+
+    def make():
+        return S.homer_mpc(hf, N, jit=False)
+
+    py = run_closed_loop(make(), rk4_step(hf.f, S.HOMER_TS, 4), ref.x[0], n, ref.x, ref.u)
+    mpc = make()
+    u_c, info_c, allocs = _replay(mpc, tmp_path / "homer", py.x[:n], ref.x, ref.u)
+    info_py = list(zip(py.status.tolist(), py.iterations.tolist(), py.fallback.astype(int)))
+    _assert_same_steps(u_c, info_c, py.u, info_py, solver_tolerance(mpc)[0])
+    volts = np.array([np.asarray(hf.voltage(x, u)).ravel() for x, u in zip(py.x, py.u)])
+    assert np.abs(volts).max() > hf.V_max - 1e-3  # the constraint rows were active
+    assert allocs == 0
+
+
+def _double_integrator(**kw) -> LTVMPC:
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    f = ca.Function("dint", [x, u], [ca.vertcat(x[1], u)])
+    s = MPCSettings(horizon=5, Ts=0.1, Q=np.diag([1.0, 0.1]), R=[[0.01]], u_min=-1.0,
+                    u_max=1.0, jit=False, **kw)
+    return LTVMPC(f, s)
+
+
+def test_infeasible_steps_fall_back_as_python(tmp_path):
+    """Feasible, then infeasible (speed bound out of reach: the shifted plan, then u_ref),
+    then feasible again; one step with a NaN reference entry is rejected in between."""
+    kw = dict(x_min=[-np.inf, 2.0])
+    T, N = 14, 5
+    X = np.tile([0.0, 2.5], (T, 1))
+    X[3:11, 1] = 0.0  # v = 0 cannot reach v >= 2 within one period at |a| <= 1
+    xr = np.tile([1.0, 2.5], (T + N + 1, 1))
+    ur = np.full((T + N, 1), 0.3)
+    with pytest.raises(ValueError, match="NaN"):  # what Python does with such a step
+        _double_integrator(**kw).step(X[0], np.where(np.arange(2) == 1, np.nan, xr[:N + 1]))
+    u_c, info_c, allocs = _replay(_double_integrator(**kw), tmp_path / "dint", X, xr, ur,
+                                  bad_step=7)
+    bad = info_c.pop(7)
+    assert bad[0] == "-1" and bad[1] == "-2" and bad[6] == str(2 + 3)  # x has 2 entries
+    u_c = np.delete(u_c, 7, axis=0)
+    # the rejected step changed nothing in C: Python takes the other steps, same windows
+    mpc = _double_integrator(**kw)
+    u_py, info_py = [], []
+    for k in (k for k in range(T) if k != 7):
+        u_py.append(mpc.step(X[k], xr[k:k + N + 1], ur[k:k + N]))
+        info_py.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
+    statuses = {s for s, _, _ in info_py}
+    assert status_name(3) == "OSQP_PRIMAL_INFEASIBLE" and 3 in statuses and 1 in statuses
+    fb = [k for k, (_, _, f) in enumerate(info_py) if f]
+    assert len(fb) >= N  # beyond the plan's moves: the reference input
+    assert np.isclose(u_py[fb[-1]][0], 0.3)
+    _assert_same_steps(u_c, info_c, np.array(u_py), info_py, 1e-9 + solver_tolerance(mpc)[0])
+    assert allocs == 0
+
+
+def test_max_iterations_fall_back_as_python(tmp_path):
+    kw = dict(max_iter=3)
+    T, N = 6, 5
+    X = np.array([[0.0, 0.0], [0.1, 0.2], [0.3, 0.1], [0.2, -0.1], [0.0, 0.0], [0.5, 0.5]])
+    xr = np.tile([1.0, 0.0], (T + N + 1, 1))
+    ur = np.full((T + N, 1), 2.0)  # beyond the bound: the fallback is clipped to 1
+    u_py, info_py = _python_steps(lambda: _double_integrator(**kw), X, xr, ur)
+    assert all(s == 7 and f == 1 for s, _, f in info_py)  # OSQP_MAX_ITER_REACHED
+    np.testing.assert_array_equal(u_py, 1.0)
+    u_c, info_c, allocs = _replay(_double_integrator(**kw), tmp_path / "maxit", X, xr, ur)
+    _assert_same_steps(u_c, info_c, u_py, info_py, 0.0)
+    assert allocs == 0
+
+
+def test_controller_library_references_no_allocator(lane_change):
+    """No malloc/calloc/realloc/free anywhere in libmpc.a (OSQP's embedded code included)."""
+    *_, build = lane_change
+    nm = subprocess.run(["nm", "-u", str(build / "controller" / "libmpc.a")], capture_output=True,
+                        text=True)
+    assert nm.returncode == 0, nm.stderr
+    undefined = {l.split()[-1] for l in nm.stdout.splitlines() if l.strip() and ":" not in l}
+    assert not undefined & {"malloc", "calloc", "realloc", "free"}, undefined
+
+
+def test_export_refuses_unset_controller_and_foreign_folder(tmp_path):
+    with pytest.raises(ValueError, match="not set up"):
+        export_c(_double_integrator(), tmp_path / "x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    mpc = _double_integrator()
+    mpc.setup(np.zeros(2), np.zeros(2))
+    with pytest.raises(FileExistsError, match="not an MPC export"):
+        export_c(mpc, tmp_path / "mine")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
