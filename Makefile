@@ -53,6 +53,7 @@ bench: $(STAMP) lib   ## side-by-side timings (never asserted in tests)
 	@test -f bench/homer_robustness.py && $(PY) bench/homer_robustness.py || true
 	$(PY) -m pip install -q "do-mpc>=5" || echo "do-mpc not installable: its column is skipped"
 	$(PY) bench/mpc.py
+	$(PY) bench/mpc_c.py
 
 reports: $(STAMP)   ## full thesis reproductions into reports/
 	$(PY) -m runtime report leonard --out reports/leonard

@@ -1,0 +1,183 @@
+"""MPC per-step time in C (the exported controller) beside the Python routes.
+
+    python bench/mpc_c.py [--horizons 10 20 50] [--repeat 5] [--cflags "-O3 -std=c99"]
+                          [--no-do-mpc] [--json FILE]
+
+Two problems, each timed per step over the whole closed loop (median and p99; the Python
+routes leave out their first step, which includes setup and compilation):
+
+Lane change (Leonard's nonlinear generated model, 3.5 m, 150 steps, LTV: the stage models
+and so the QP matrix change every step)
+    ``C``: examples/embed_mpc (``mpc_step`` timed with ``clock_gettime(CLOCK_MONOTONIC)`` in
+    C; the program's JSON line); ``Python``: the same :class:`runtime.mpc.LTVMPC` (``jit``)
+    through :func:`runtime.mpc.run_closed_loop`.
+Linear bench problem (:mod:`runtime.bench_mpc`: Leonard's linear motor model, +-24 V, 200
+steps; LTI stages, so no refactorization)
+    ``C``: the export of the same controller, fed the Python closed loop's states through
+    the export's ``mpc_replay`` (C timing around ``mpc_step`` only); ``Python`` (ours),
+    CasADi ``qpsol`` + osqp and do-mpc (IPOPT) as in ``bench/mpc.py``.
+
+Each C run is repeated ``--repeat`` times (times pooled: this is a shared machine). The
+largest input difference of C against Python is printed (both take the same OSQP steps).
+Timings only; nothing here asserts.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from runtime import bench_mpc as B  # noqa: E402
+from runtime.model import load  # noqa: E402
+from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop  # noqa: E402
+from runtime.mpc_export import export_c  # noqa: E402
+from runtime.studies import mpc as S  # noqa: E402
+
+EXAMPLE = REPO / "examples" / "embed_mpc"
+LANE_STEPS = 150
+
+
+def _stats(us: np.ndarray) -> dict:
+    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99))}
+
+
+def lane_change(N: int, repeat: int, cflags: str, work: Path) -> dict:
+    """C example and Python controller on the lane change at horizon ``N``."""
+    build = work / f"lane_N{N}"
+    out = build / "lane_change"
+    subprocess.run(["make", "-s", "-C", str(EXAMPLE), f"PY={sys.executable}", f"BUILD={build}",
+                    f"OUT={out}", f"HORIZON={N}", f"STEPS={LANE_STEPS}", f"CFLAGS={cflags}",
+                    "build"], check=True, capture_output=True, text=True)
+    c_us, u_c = [], None
+    for _ in range(repeat):
+        lines = subprocess.run([str(out)], check=True, capture_output=True,
+                               text=True).stdout.strip().splitlines()
+        rows = [line.split() for line in lines[:-2]]
+        c_us += [float(r[-1]) for r in rows]
+        u_c = np.array([[float(v) for v in r[8:10]] for r in rows])
+        summary = json.loads(lines[-1])
+    model = load("leonard")
+    ref = S.leonard_reference(model, "lane_change", LANE_STEPS + N + 1)
+    plant = rk4_step(S.leonard_dynamics(model), S.LEONARD_TS, 10)
+    py_us = []
+    for _ in range(max(1, repeat // 2)):
+        res = run_closed_loop(S.leonard_mpc(model, N, jit=True), plant, ref.x[0], LANE_STEPS,
+                              ref.x, ref.u)
+        py_us += list(1e6 * res.step_time[1:])
+    return {"N": N, "c": _stats(np.array(c_us)), "python": _stats(np.array(py_us)),
+            "max_cross_track_m": summary["max_cross_track_m"],
+            "max_u_difference": float(np.abs(u_c - res.u).max())}
+
+
+def _replay_times(mpc: LTVMPC, X: np.ndarray, x_ref: np.ndarray, folder: Path, repeat: int,
+                  cflags: str) -> tuple[np.ndarray, np.ndarray]:
+    """Export ``mpc`` (set up at ``X[0]``), replay the states ``repeat`` times: (us, u)."""
+    N, nu = mpc.layout.N, mpc.layout.nu
+    mpc.setup(X[0], x_ref)
+    export_c(mpc, folder)
+    subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={cflags}", "mpc_replay"],
+                   check=True, capture_output=True, text=True)
+    ref = np.concatenate([np.tile(x_ref, N + 1), np.zeros(N * nu)])
+    text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate([x, ref])) for x in X)
+    us, u = [], None
+    for _ in range(repeat):
+        out = subprocess.run([str(folder / "mpc_replay")], input=text, check=True,
+                             capture_output=True, text=True).stdout.strip().splitlines()[:-2]
+        rows = [line.split() for line in out]
+        us += [1e-3 * float(r[-1]) for r in rows]
+        u = np.array([[float(v) for v in r[:nu]] for r in rows])
+    return np.array(us), u
+
+
+def linear_problem(N: int, repeat: int, cflags: str, work: Path, with_do_mpc: bool) -> dict:
+    """The bench_mpc problem: C replay beside ours, qpsol and do-mpc."""
+    prob = B.leonard_problem()
+    steps = 200
+    ours = B.run_ours(prob, N, steps, max(1, repeat // 2), jit=True)
+    cas = B.run_casadi_osqp(prob, N, steps, max(1, repeat // 2))
+    dmp = B.run_do_mpc(prob, N, steps, 1) if with_do_mpc else None
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", prob.nx), ca.SX.sym("u", prob.nu)
+    f = ca.Function("leonard_linear", [x, u], [ca.mtimes(ca.DM(prob.F), x)
+                                               + ca.mtimes(ca.DM(prob.G), u)])
+    s = MPCSettings(horizon=int(N), Ts=prob.Ts, Q=prob.Q, R=prob.R, u_min=-prob.u_max,
+                    u_max=prob.u_max, eps_abs=B.EPS, eps_rel=B.EPS, jit=False)
+    c_us, u_c = _replay_times(LTVMPC(f, s), ours.x[:-1], np.zeros(prob.nx),
+                              work / f"linear_N{N}", repeat, cflags)
+    return {"N": N, "c": _stats(c_us), "python": _stats(1e6 * ours.times),
+            "casadi_osqp": _stats(1e6 * cas.times),
+            "do_mpc": _stats(1e6 * dmp.times) if dmp else None,
+            "max_u_difference": float(np.abs(u_c - ours.u).max())}
+
+
+def _cell(st: dict | None) -> str:
+    return "      n/a        " if st is None else f"{st['median_us']:8.1f} {st['p99_us']:8.1f}"
+
+
+def _print(lane: list[dict], lin: list[dict]) -> None:
+    print(f"\nLane change (nonlinear model, LTV, {LANE_STEPS} steps)  [us: median p99]")
+    print(f"{'N':>4} | {'C':^17} | {'Python':^17} | {'x faster':>8} | {'max|du| C-Py':>12} | "
+          "max cross-track")
+    for r in lane:
+        sp = r["python"]["median_us"] / r["c"]["median_us"]
+        print(f"{r['N']:>4} | {_cell(r['c'])} | {_cell(r['python'])} | {sp:7.1f}x | "
+              f"{r['max_u_difference']:12.2e} | {r['max_cross_track_m']:.4f} m")
+    print("\nLinear bench problem (LTI, 200 steps)  [us: median p99]")
+    print(f"{'N':>4} | {'C (replay)':^17} | {'Python (ours)':^17} | {'qpsol+osqp':^17} | "
+          f"{'do-mpc':^17} | {'max|du| C-Py':>12}")
+    for r in lin:
+        print(f"{r['N']:>4} | {_cell(r['c'])} | {_cell(r['python'])} | "
+              f"{_cell(r['casadi_osqp'])} | {_cell(r['do_mpc'])} | {r['max_u_difference']:12.2e}")
+    row = next((r for r in lane if r["N"] == 50), None)
+    if row:
+        med, p99 = row["c"]["median_us"], row["c"]["p99_us"]
+        print(f"\ntarget N=50 lane change in C: median {med:.1f} us ("
+              f"{'under' if med < 60 else 'OVER'} 60 us), p99 {p99 / med:.2f}x the median ("
+              f"{'under' if p99 < 2 * med else 'OVER'} 2x)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="MPC per-step time: the exported C controller "
+                                             "beside Python, CasADi qpsol and do-mpc")
+    ap.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 50])
+    ap.add_argument("--repeat", type=int, default=5, help="C runs per case (times pooled)")
+    ap.add_argument("--cflags", default="-O3 -std=c99 -Wall", help="C flags of the builds")
+    ap.add_argument("--no-do-mpc", action="store_true", help="skip the do-mpc column")
+    ap.add_argument("--json", type=Path, default=None, help="write the rows to FILE")
+    args = ap.parse_args(argv)
+    if args.repeat < 1 or any(n < 1 for n in args.horizons):
+        ap.error("--repeat and horizons must be >= 1")
+    with_do_mpc = not args.no_do_mpc and B.do_mpc_available()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="eomc-mpc-c-") as tmp:
+        work = Path(tmp)
+        lane = [lane_change(N, args.repeat, args.cflags, work) for N in args.horizons]
+        lin = [linear_problem(N, args.repeat, args.cflags, work, with_do_mpc)
+               for N in args.horizons]
+    print(f"C flags: {args.cflags}; do-mpc: {'IPOPT' if with_do_mpc else 'skipped'}; "
+          f"{time.perf_counter() - t0:.0f} s")
+    _print(lane, lin)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"lane_change": lane, "linear": lin}, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
