@@ -264,3 +264,20 @@ def test_export_refuses_unset_controller_and_foreign_folder(tmp_path):
     with pytest.raises(FileExistsError, match="not an MPC export"):
         export_c(mpc, tmp_path / "mine")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+def test_other_settings_replay(tmp_path):
+    """OSQP's own scaling, linearization about the reference, RK4 stages, no warm start."""
+    kw = dict(equilibration="osqp", linearize_about="reference", discretization="rk4",
+              warm_start=False, x_max=[np.inf, 1.5])
+    T, N = 12, 5
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(-1, 1, T), rng.uniform(-1, 1, T)])
+    xr = np.column_stack([np.linspace(0, 1, T + N + 1), np.full(T + N + 1, 0.5)])
+    ur = np.zeros((T + N, 1))
+    u_py, info_py = _python_steps(lambda: _double_integrator(**kw), X, xr, ur)
+    assert all(f == 0 for _, _, f in info_py)
+    mpc = _double_integrator(**kw)
+    u_c, info_c, allocs = _replay(mpc, tmp_path / "other", X, xr, ur)
+    _assert_same_steps(u_c, info_c, u_py, info_py, solver_tolerance(mpc)[0])
+    assert allocs == 0
