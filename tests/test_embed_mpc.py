@@ -18,7 +18,9 @@ equilibrated QP is below ``eps_d = eps_abs + eps_rel * max(1, |qh|_inf)``; along
 ``|u_i - u_i*| <= eps_d / (2 c D_i lambda_min(R))`` and two accepted solutions differ by at
 most twice that. States: each period the plant moves by at most ``|B|_inf`` times the input
 difference (``B`` the stage input matrices), summed over the run (no credit taken for the
-closed loop's contraction).
+closed loop's contraction). Taking the same iterations, the two runs differ only by the
+rounding of the same operations; the lane change also asserts that they agree to half the
+digits of a double (``sqrt(machine eps)`` of each signal's scale).
 """
 
 from __future__ import annotations
@@ -115,8 +117,10 @@ def test_example_matches_python_controller(lane_change):
     assert tol_u < 5.0  # the bound means something against +-24 V
     np.testing.assert_allclose(u, py.u, rtol=0, atol=tol_u)
     np.testing.assert_allclose(z, py.x, rtol=0, atol=tol_x * STEPS)
-    # rounding, not the solver's tolerance, separates the two runs (same iterations)
-    assert np.abs(u - py.u).max() < 1e-3 * tol_u
+    # with the same iterations only rounding separates the runs: half the double digits
+    half = np.sqrt(np.finfo(float).eps)
+    assert np.all(np.abs(u - py.u) <= half * np.abs(py.u).max(axis=0))
+    assert np.all(np.abs(z - py.x) <= half * np.maximum(np.abs(py.x).max(axis=0), 1.0))
     # the lane change really happened in C: the car ends 3.5 m over, on the reference
     ct = np.array([float(r[13]) for r in rows[:-1]])
     assert abs(z[-1, 2] - ref.x[STEPS, 2]) < 0.01 and np.abs(ct).max() > 0.01
