@@ -11,7 +11,7 @@ and so the QP matrix change every step)
     ``C``: examples/embed_mpc (``mpc_step`` timed with ``clock_gettime(CLOCK_MONOTONIC)`` in
     C; the program's JSON line); ``Python``: the same :class:`runtime.mpc.LTVMPC` (``jit``)
     through :func:`runtime.mpc.run_closed_loop`.
-Linear bench problem (:mod:`runtime.bench_mpc`: Leonard's linear motor model, +-24 V, 200
+Linear bench problem (:mod:`runtime.studies.mpc.bench`: Leonard's linear motor model, +-24 V, 200
 steps; LTI stages, so no refactorization)
     ``C``: the export of the same controller, fed the Python closed loop's states through
     the export's ``mpc_replay`` (C timing around ``mpc_step`` only); ``Python`` (ours),
@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from runtime import bench_mpc as B  # noqa: E402
+from runtime.studies.mpc import bench as B  # noqa: E402
 from runtime.model import load  # noqa: E402
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop  # noqa: E402
 from runtime.mpc_export import export_c  # noqa: E402

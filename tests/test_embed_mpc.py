@@ -37,7 +37,9 @@ import pytest
 import runtime
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop, status_name
 from runtime.mpc_export import export_c
+from runtime import trajectories as tr
 from runtime.studies import mpc as S
+from runtime.studies.homer.setup import LIMITS
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "embed_mpc"
@@ -175,7 +177,7 @@ def test_homer_voltage_rows_replay(tmp_path):
     homer = runtime.load("homer")
     hf = S.homer_functions(homer)
     N = 8
-    traj = S.tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS)
+    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS, limits=LIMITS)
     traj = traj.sample(traj.t[:115])  # the acceleration: the voltage rows bind
     ref = S.homer_reference(homer, traj, hf, extra=N + 1)
     n = traj.t.size
