@@ -287,3 +287,26 @@ def test_other_settings_replay(tmp_path):
     u_c, info_c, allocs = _replay(mpc, tmp_path / "other", X, xr, ur)
     _assert_same_steps(u_c, info_c, u_py, info_py, solver_tolerance(mpc)[0])
     assert allocs == 0
+
+
+def test_zoh_range_guard_is_reported(lane_change, leonard):
+    """A heading rate far outside the setup's range: Python warns and counts, C flags it."""
+    *_, ref, build = lane_change
+    tool = _build(build / "controller")
+    X = np.array([ref.x[0], ref.x[1] + [0.0, 50.0, 0.0, 0.0, 0.0], ref.x[2]])
+    N = HORIZON
+    lines = [" ".join(repr(float(v)) for v in np.concatenate(
+        [X[k], ref.x[k:k + N + 1].ravel(), ref.u[k:k + N].ravel()])) for k in range(3)]
+    out = subprocess.run([str(tool)], input="\n".join(lines), capture_output=True, text=True,
+                         timeout=60).stdout.split("\n")[:3]
+    flags = [int(line.split()[6]) for line in out]
+    mpc = S.leonard_mpc(leonard, N, jit=False)
+    with pytest.warns(RuntimeWarning, match="ZOH exponential"):
+        u_py, info_py = [], []
+        for k in range(3):
+            u_py.append(mpc.step(X[k], ref.x[k:k + N + 1], ref.u[k:k + N]))
+            info_py.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
+    assert flags == [0, 1, 0] and mpc.stats.expm_norm_exceeded == 1
+    u_c = np.array([[float(v) for v in line.split()[:2]] for line in out])
+    _assert_same_steps(u_c, [line.split()[2:] for line in out], np.array(u_py), info_py,
+                       solver_tolerance(mpc)[0])
