@@ -171,7 +171,7 @@ def _data_header(mpc: LTVMPC, stage: ca.Function) -> str:
     sizes = {
         "N": L.N, "NX": L.nx, "NU": L.nu, "NG": L.ng, "NZ": L.n, "NY": L.m, "UCOL": L.ucol,
         "ROW_DYN": L.row_dyn, "ROW_G": L.row_g, "STAGE_LEN": L.stage_len,
-        "NV": L.N * L.stage_len, "NNZ_A": mpc._Ax.size,
+        "NV": L.N * L.stage_len,
         "NA_PAT": off[1] - off[0], "NB_PAT": off[2] - off[1], "B_OFF": off[1],
         "LIN_PREVIOUS": int(s.linearize_about == "previous"),
         "WARM_START": int(bool(s.warm_start)), "ACCEPT_INACCURATE": int(bool(s.accept_inaccurate)),
@@ -183,17 +183,17 @@ def _data_header(mpc: LTVMPC, stage: ca.Function) -> str:
     parts += [f"#define {k} {int(v)}" for k, v in sizes.items()]
     parts += [f"#define EXPM_GUARD {_c_double(mpc._expm_guard)}", ""]
     doubles = {
-        "AX0": mpc._Ax, "WA": mpc._wA, "VALS0": mpc._vals_osqp,
+        "WAV": mpc._wA[mpc._Apos], "VALS0": mpc._vals_osqp,
         "SD": mpc._D, "SINVD": mpc._invD, "SCD": mpc._cD,
         "SE": mpc._E, "SEC": mpc._Ec, "SCE": mpc._cE, "YSIGN": mpc._ysign,
         "QM2": mpc._Qm2, "PM2": mpc._Pm2, "RM2": mpc._Rm2,
         "GMIN": mpc._gmin_tiled, "GMAX": mpc._gmax_tiled, "L0": mpc._l, "U0": mpc._u,
     }
-    ints = {"APOS": mpc._Apos, "ZMAP": mpc._zmap, "YMAP": mpc._ymap,
-            "A_ROW": L.pat[0][0], "A_COL": L.pat[0][1], "B_ROW": L.pat[1][0],
-            "B_COL": L.pat[1][1]}
+    ints = {"ZMAP": mpc._zmap, "YMAP": mpc._ymap, "A_ROW": L.pat[0][0], "A_COL": L.pat[0][1],
+            "B_ROW": L.pat[1][0], "B_COL": L.pat[1][1]}
     parts += [_array("double", k, v) for k, v in doubles.items()]
     parts += [_array("long", k, v) for k, v in ints.items()]
+    parts += [_array("OSQPInt", "APOS", mpc._Apos)]  # slots of the stage values in A's data
     bounds = [f"const double mpc_u_{k}[MPC_NU] = {{{', '.join(_c_double(v) for v in b)}}};"
               for k, b in (("min", s.u_min), ("max", s.u_max))]
     parts += bounds + ["#define UMIN mpc_u_min", "#define UMAX mpc_u_max", "#endif", ""]
@@ -302,8 +302,7 @@ static double xref[(N + 1) * NX], uref[N * NU];
 static double z[NZ], zws[NZ], zh[NZ], y[NY], yws[NY];
 static double xbar[N * NX], ubar[N * NU];
 static double vals[NV], vals_osqp[NV], cvec[N * NX], goff[ONE(N * NG)], norm[N];
-static double q[NZ], l[NY], uu[NY], qh[NZ], lh[NY], uh[NY];
-static double Ax[NNZ_A], Ah[NNZ_A];
+static double q[NZ], l[NY], uu[NY], qh[NZ], lh[NY], uh[NY], vals_h[NV];
 static double A_last[NX * NX], B_last[NX * NU];
 static int have_plan, plan_age, dual_valid, initialized;
 
@@ -317,7 +316,6 @@ static casadi_real c_w[ONE(SZ_W)];
 #define U_(k) (z + UCOL + (k) * NU)
 
 static void init_once(void) {
-    memcpy(Ax, AX0, sizeof Ax);
     memcpy(vals_osqp, VALS0, sizeof vals_osqp);
     memcpy(l, L0, sizeof l);
     memcpy(uu, U0, sizeof uu);
@@ -416,8 +414,9 @@ static void fill_step_data(const double *x0) {
         }
 }
 
-/* Equilibrate, scatter the stage values into the constraint matrix and update OSQP in
- * place (the matrix only when the stage values changed: LTI stages keep the factorization). */
+/* Equilibrate, scatter the stage values into OSQP's constraint matrix in place (at the
+ * controller's positions of the stage values in its CSC data; the matrix only when they
+ * changed: LTI stages keep the factorization), update q, l, u. */
 static int update_qp(void) {
     for (long i = 0; i < NZ; i++) qh[i] = q[i] * SCD[i];
     for (long i = 0; i < NY; i++) {
@@ -429,9 +428,8 @@ static int update_qp(void) {
     if (osqp_update_data_vec(SOLVER, qh, lh, uh)) return 0;
     if (same) return 1;
     memcpy(vals_osqp, vals, sizeof vals);
-    for (long i = 0; i < NV; i++) Ax[APOS[i]] = vals[i];
-    for (long i = 0; i < NNZ_A; i++) Ah[i] = Ax[i] * WA[i];
-    return osqp_update_data_mat(SOLVER, OSQP_NULL, OSQP_NULL, 0, Ah, OSQP_NULL, NNZ_A) == 0;
+    for (long i = 0; i < NV; i++) vals_h[i] = vals[i] * WAV[i];
+    return osqp_update_data_mat(SOLVER, OSQP_NULL, OSQP_NULL, 0, vals_h, APOS, NV) == 0;
 }
 
 static int fallback(int status, mpc_info *info, double *u) {
