@@ -44,6 +44,9 @@ from runtime.studies.homer.setup import LIMITS
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "embed_mpc"
 CFLAGS = "-O2 -std=c99 -Wall -Werror"
+# replay tools: -O0 compiles in half the time and does the same IEEE arithmetic (SSE2, no
+# contraction into FMA, no reassociation), so the comparison does not depend on it
+REPLAY_CFLAGS = "-O0 -std=c99 -Wall -Werror"
 HORIZON, STEPS = 50, 60  # the lane change runs from 2 s to 5 s; 60 steps = 12 s
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None,
                                 reason="needs gcc and make")
@@ -61,7 +64,7 @@ def solver_tolerance(mpc: LTVMPC) -> tuple[float, float]:
 
 
 def _build(folder: Path, target: str = "mpc_replay") -> Path:
-    res = subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={CFLAGS}", target],
+    res = subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={REPLAY_CFLAGS}", target],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     return folder / target
@@ -310,3 +313,21 @@ def test_zoh_range_guard_is_reported(lane_change, leonard):
     u_c = np.array([[float(v) for v in line.split()[:2]] for line in out])
     _assert_same_steps(u_c, [line.split()[2:] for line in out], np.array(u_py), info_py,
                        solver_tolerance(mpc)[0])
+
+
+def test_export_is_byte_stable_and_manifest_hashes_every_file(tmp_path):
+    import hashlib
+
+    trees = []
+    for name in ("a", "b"):
+        mpc = _double_integrator()
+        mpc.setup(np.zeros(2), np.ones(2))
+        out = export_c(mpc, tmp_path / name)
+        trees.append({str(f.relative_to(out)): f.read_bytes() for f in out.rglob("*")
+                      if f.is_file()})
+    assert trees[0] == trees[1]
+    manifest = json.loads(trees[0].pop("manifest.json"))
+    assert manifest["sha256"] == {k: hashlib.sha256(v).hexdigest() for k, v in trees[0].items()}
+    assert manifest["sizes"]["N"] == 5 and manifest["settings"]["eps_abs"] == 1e-6
+    assert {"mpc.h", "mpc.c", "mpc_stage.c", "osqp/mpc_qp_workspace.c",
+            "osqp/LICENSE"} <= set(trees[0])

@@ -120,7 +120,8 @@ int main(void) {
     print_state(LC_STEPS, z);
     printf("\n");
     qsort(times_us, LC_STEPS, sizeof *times_us, cmp_double);
-    printf("{\"median_us\": %.3f, \"p99_us\": %.3f, \"max_cross_track_m\": %.17g, \"steps\": %d}\n",
-           percentile(times_us, LC_STEPS, 50), percentile(times_us, LC_STEPS, 99), max_ct, LC_STEPS);
+    printf("{\"median_us\": %.3f, \"p99_us\": %.3f, \"max_cross_track_m\": %.17g, "
+           "\"steps\": %d}\n", percentile(times_us, LC_STEPS, 50),
+           percentile(times_us, LC_STEPS, 99), max_ct, LC_STEPS);
     return 0;
 }
