@@ -273,6 +273,8 @@ def test_export_refuses_unset_controller_and_foreign_folder(tmp_path):
     with pytest.raises(FileExistsError, match="not an MPC export"):
         export_c(mpc, tmp_path / "mine")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+    (tmp_path / "empty").mkdir()
+    assert (export_c(mpc, tmp_path / "empty") / "mpc.h").is_file()  # an empty folder is fine
 
 
 def test_other_settings_replay(tmp_path):
