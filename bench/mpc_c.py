@@ -55,12 +55,12 @@ def _stats(us: np.ndarray) -> dict:
     return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99))}
 
 
-def lane_change(N: int, repeat: int, cflags: str, work: Path) -> dict:
-    """C example and Python controller on the lane change at horizon ``N``."""
-    build = work / f"lane_N{N}"
+def lane_change(horizon: int, repeat: int, cflags: str, work: Path) -> dict:
+    """C example and Python controller on the lane change with ``horizon`` stages."""
+    build = work / f"lane_h{horizon}"
     out = build / "lane_change"
     subprocess.run(["make", "-s", "-C", str(EXAMPLE), f"PY={sys.executable}", f"BUILD={build}",
-                    f"OUT={out}", f"HORIZON={N}", f"STEPS={LANE_STEPS}", f"CFLAGS={cflags}",
+                    f"OUT={out}", f"HORIZON={horizon}", f"STEPS={LANE_STEPS}", f"CFLAGS={cflags}",
                     "build"], check=True, capture_output=True, text=True)
     c_us, u_c = [], None
     for _ in range(repeat):
@@ -71,14 +71,14 @@ def lane_change(N: int, repeat: int, cflags: str, work: Path) -> dict:
         u_c = np.array([[float(v) for v in r[8:10]] for r in rows])
         summary = json.loads(lines[-1])
     model = load("leonard")
-    ref = S.leonard_reference(model, "lane_change", LANE_STEPS + N + 1)
+    ref = S.leonard_reference(model, "lane_change", LANE_STEPS + horizon + 1)
     plant = rk4_step(S.leonard_dynamics(model), S.LEONARD_TS, 10)
     py_us = []
     for _ in range(max(1, repeat // 2)):
-        res = run_closed_loop(S.leonard_mpc(model, N, jit=True), plant, ref.x[0], LANE_STEPS,
+        res = run_closed_loop(S.leonard_mpc(model, horizon, jit=True), plant, ref.x[0], LANE_STEPS,
                               ref.x, ref.u)
         py_us += list(1e6 * res.step_time[1:])
-    return {"N": N, "c": _stats(np.array(c_us)), "python": _stats(np.array(py_us)),
+    return {"horizon": horizon, "c": _stats(np.array(c_us)), "python": _stats(np.array(py_us)),
             "max_cross_track_m": summary["max_cross_track_m"],
             "max_u_difference": float(np.abs(u_c - res.u).max())}
 
@@ -86,12 +86,12 @@ def lane_change(N: int, repeat: int, cflags: str, work: Path) -> dict:
 def _replay_times(mpc: LTVMPC, X: np.ndarray, x_ref: np.ndarray, folder: Path, repeat: int,
                   cflags: str) -> tuple[np.ndarray, np.ndarray]:
     """Export ``mpc`` (set up at ``X[0]``), replay the states ``repeat`` times: (us, u)."""
-    N, nu = mpc.layout.N, mpc.layout.nu
+    horizon, nu = mpc.layout.N, mpc.layout.nu
     mpc.setup(X[0], x_ref)
     export_c(mpc, folder)
     subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={cflags}", "mpc_replay"],
                    check=True, capture_output=True, text=True)
-    ref = np.concatenate([np.tile(x_ref, N + 1), np.zeros(N * nu)])
+    ref = np.concatenate([np.tile(x_ref, horizon + 1), np.zeros(horizon * nu)])
     text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate([x, ref])) for x in X)
     us, u = [], None
     for _ in range(repeat):
@@ -103,23 +103,23 @@ def _replay_times(mpc: LTVMPC, X: np.ndarray, x_ref: np.ndarray, folder: Path, r
     return np.array(us), u
 
 
-def linear_problem(N: int, repeat: int, cflags: str, work: Path, with_do_mpc: bool) -> dict:
+def linear_problem(horizon: int, repeat: int, cflags: str, work: Path, with_do_mpc: bool) -> dict:
     """The bench_mpc problem: C replay beside ours, qpsol and do-mpc."""
     prob = B.leonard_problem()
     steps = 200
-    ours = B.run_ours(prob, N, steps, max(1, repeat // 2), jit=True)
-    cas = B.run_casadi_osqp(prob, N, steps, max(1, repeat // 2))
-    dmp = B.run_do_mpc(prob, N, steps, 1) if with_do_mpc else None
+    ours = B.run_ours(prob, horizon, steps, max(1, repeat // 2), jit=True)
+    cas = B.run_casadi_osqp(prob, horizon, steps, max(1, repeat // 2))
+    dmp = B.run_do_mpc(prob, horizon, steps, 1) if with_do_mpc else None
     import casadi as ca
 
     x, u = ca.SX.sym("x", prob.nx), ca.SX.sym("u", prob.nu)
     f = ca.Function("leonard_linear", [x, u], [ca.mtimes(ca.DM(prob.F), x)
                                                + ca.mtimes(ca.DM(prob.G), u)])
-    s = MPCSettings(horizon=int(N), Ts=prob.Ts, Q=prob.Q, R=prob.R, u_min=-prob.u_max,
+    s = MPCSettings(horizon=int(horizon), Ts=prob.Ts, Q=prob.Q, R=prob.R, u_min=-prob.u_max,
                     u_max=prob.u_max, eps_abs=B.EPS, eps_rel=B.EPS, jit=False)
     c_us, u_c = _replay_times(LTVMPC(f, s), ours.x[:-1], np.zeros(prob.nx),
-                              work / f"linear_N{N}", repeat, cflags)
-    return {"N": N, "c": _stats(c_us), "python": _stats(1e6 * ours.times),
+                              work / f"linear_h{horizon}", repeat, cflags)
+    return {"horizon": horizon, "c": _stats(c_us), "python": _stats(1e6 * ours.times),
             "casadi_osqp": _stats(1e6 * cas.times),
             "do_mpc": _stats(1e6 * dmp.times) if dmp else None,
             "max_u_difference": float(np.abs(u_c - ours.u).max())}
@@ -131,22 +131,22 @@ def _cell(st: dict | None) -> str:
 
 def _print(lane: list[dict], lin: list[dict]) -> None:
     print(f"\nLane change (nonlinear model, LTV, {LANE_STEPS} steps)  [us: median p99]")
-    print(f"{'N':>4} | {'C':^17} | {'Python':^17} | {'x faster':>8} | {'max|du| C-Py':>12} | "
+    print(f"{'horizon':>7} | {'C':^17} | {'Python':^17} | {'x faster':>8} | {'max|du| C-Py':>12} | "
           "max cross-track")
     for r in lane:
         sp = r["python"]["median_us"] / r["c"]["median_us"]
-        print(f"{r['N']:>4} | {_cell(r['c'])} | {_cell(r['python'])} | {sp:7.1f}x | "
+        print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['python'])} | {sp:7.1f}x | "
               f"{r['max_u_difference']:12.2e} | {r['max_cross_track_m']:.4f} m")
     print("\nLinear bench problem (LTI, 200 steps)  [us: median p99]")
-    print(f"{'N':>4} | {'C (replay)':^17} | {'Python (ours)':^17} | {'qpsol+osqp':^17} | "
+    print(f"{'horizon':>7} | {'C (replay)':^17} | {'Python (ours)':^17} | {'qpsol+osqp':^17} | "
           f"{'do-mpc':^17} | {'max|du| C-Py':>12}")
     for r in lin:
-        print(f"{r['N']:>4} | {_cell(r['c'])} | {_cell(r['python'])} | "
+        print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['python'])} | "
               f"{_cell(r['casadi_osqp'])} | {_cell(r['do_mpc'])} | {r['max_u_difference']:12.2e}")
-    row = next((r for r in lane if r["N"] == 50), None)
+    row = next((r for r in lane if r["horizon"] == 50), None)
     if row:
         med, p99 = row["c"]["median_us"], row["c"]["p99_us"]
-        print(f"\ntarget N=50 lane change in C: median {med:.1f} us ("
+        print(f"\ntarget horizon=50 lane change in C: median {med:.1f} us ("
               f"{'under' if med < 60 else 'OVER'} 60 us), p99 {p99 / med:.2f}x the median ("
               f"{'under' if p99 < 2 * med else 'OVER'} 2x)")
 
@@ -166,9 +166,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="eomc-mpc-c-") as tmp:
         work = Path(tmp)
-        lane = [lane_change(N, args.repeat, args.cflags, work) for N in args.horizons]
-        lin = [linear_problem(N, args.repeat, args.cflags, work, with_do_mpc)
-               for N in args.horizons]
+        lane = [lane_change(horizon, args.repeat, args.cflags, work) for horizon in args.horizons]
+        lin = [linear_problem(horizon, args.repeat, args.cflags, work, with_do_mpc)
+               for horizon in args.horizons]
     print(f"C flags: {args.cflags}; do-mpc: {'IPOPT' if with_do_mpc else 'skipped'}; "
           f"{time.perf_counter() - t0:.0f} s")
     _print(lane, lin)

@@ -34,8 +34,8 @@ OSQP installed (only libc and libm):
 The fixed C sources (``mpc.c``, ``mpc_replay.c``, the Makefile, the header template) are data
 files in ``runtime/mpc_export_c/``; the export writes the same bytes for the same controller.
 
-``ref`` is the reference window of one step, ``x_ref`` (N + 1 rows of nx) followed by
-``u_ref`` (N rows of nu), row after row: the ``x_ref``/``u_ref`` arguments of
+``ref`` is the reference window of one step, ``x_ref`` (horizon + 1 rows of nx) followed by
+``u_ref`` (horizon rows of nu), row after row: the ``x_ref``/``u_ref`` arguments of
 :meth:`LTVMPC.step` as full windows. The C controller starts without a plan, as the Python
 controller after :meth:`LTVMPC.setup` (or :meth:`LTVMPC.reset`); from the same start, state
 and references it takes the same steps (same OSQP iterations, results equal to rounding).
@@ -175,7 +175,7 @@ def _data_header(mpc: LTVMPC, stage: ca.Function) -> str:
     s, L = mpc.settings, mpc.layout
     off = L.block_offsets
     sizes = {
-        "N": L.N, "NX": L.nx, "NU": L.nu, "NG": L.ng, "NZ": L.n, "NY": L.m, "UCOL": L.ucol,
+        "HORIZON": L.N, "NX": L.nx, "NU": L.nu, "NG": L.ng, "NZ": L.n, "NY": L.m, "UCOL": L.ucol,
         "ROW_DYN": L.row_dyn, "ROW_G": L.row_g, "STAGE_LEN": L.stage_len,
         "NV": L.N * L.stage_len,
         "NA_PAT": off[1] - off[0], "NB_PAT": off[2] - off[1], "B_OFF": off[1],
@@ -213,7 +213,7 @@ def _public_header(mpc: LTVMPC) -> str:
                                if s.discretization == "zoh" else "")
     template = string.Template((TEMPLATES / "mpc.h.in").read_text())
     return template.substitute(
-        N=L.N, NX=L.nx, NU=L.nu, NG=L.ng, TS=_c_double(s.Ts), ts=f"{s.Ts:g}",
+        horizon=L.N, NX=L.nx, NU=L.nu, NG=L.ng, TS=_c_double(s.Ts), ts=f"{s.Ts:g}",
         disc=disc, lin=s.linearize_about, eps_abs=f"{s.eps_abs:g}", eps_rel=f"{s.eps_rel:g}",
         max_iter=int(s.max_iter), check=int(s.check_termination), eq=s.equilibration,
         nz=L.n, ny=L.m)
@@ -226,7 +226,7 @@ def _write_manifest(mpc: LTVMPC, out: Path) -> None:
     info = {
         "producer": "eomc runtime.mpc_export",
         "versions": {k: importlib.metadata.version(k) for k in ("casadi", "osqp", "numpy")},
-        "sizes": {"N": L.N, "nx": L.nx, "nu": L.nu, "ng": L.ng, "qp_variables": L.n,
+        "sizes": {"horizon": L.N, "nx": L.nx, "nu": L.nu, "ng": L.ng, "qp_variables": L.n,
                   "qp_rows": L.m},
         "settings": {"Ts": s.Ts, "discretization": s.discretization,
                      "linearize_about": s.linearize_about, "eps_abs": s.eps_abs,

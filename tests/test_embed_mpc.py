@@ -137,13 +137,13 @@ def test_example_matches_python_controller(lane_change):
 def _replay(mpc: LTVMPC, folder: Path, X: np.ndarray, xr: np.ndarray, ur: np.ndarray,
             bad_step: int | None = None) -> tuple[np.ndarray, list[list[str]], int]:
     """Export ``mpc`` (set up at step 0's data), replay the states, parse the output."""
-    N = mpc.layout.N
-    mpc.setup(X[0], xr[:N + 1], ur[:N])
+    horizon = mpc.layout.N
+    mpc.setup(X[0], xr[:horizon + 1], ur[:horizon])
     export_c(mpc, folder)
     tool = _build(folder)
     lines = []
     for k in range(X.shape[0]):
-        row = np.concatenate([X[k], xr[k:k + N + 1].ravel(), ur[k:k + N].ravel()])
+        row = np.concatenate([X[k], xr[k:k + horizon + 1].ravel(), ur[k:k + horizon].ravel()])
         if k == bad_step:
             row = row.copy()
             row[mpc.layout.nx + 3] = np.nan
@@ -162,10 +162,10 @@ def _replay(mpc: LTVMPC, folder: Path, X: np.ndarray, xr: np.ndarray, ur: np.nda
 def _python_steps(make_mpc, X, xr, ur):
     """Inputs, statuses, iterations, fallback flags of a fresh controller on the states X."""
     mpc = make_mpc()
-    N = mpc.layout.N
+    horizon = mpc.layout.N
     u, info = [], []
     for k in range(X.shape[0]):
-        u.append(mpc.step(X[k], xr[k:k + N + 1], ur[k:k + N]))
+        u.append(mpc.step(X[k], xr[k:k + horizon + 1], ur[k:k + horizon]))
         info.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
     return np.array(u), info
 
@@ -179,14 +179,14 @@ def _assert_same_steps(u_c, info_c, u_py, info_py, tol_u):
 def test_homer_voltage_rows_replay(tmp_path):
     homer = runtime.load("homer")
     hf = S.homer_functions(homer)
-    N = 8
+    horizon = 8
     traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS, limits=LIMITS)
     traj = traj.sample(traj.t[:115])  # the acceleration: the voltage rows bind
-    ref = S.homer_reference(homer, traj, hf, extra=N + 1)
+    ref = S.homer_reference(homer, traj, hf, extra=horizon + 1)
     n = traj.t.size
 
     def make():
-        return S.homer_mpc(hf, N, jit=False)
+        return S.homer_mpc(hf, horizon, jit=False)
 
     py = run_closed_loop(make(), rk4_step(hf.f, S.HOMER_TS, 4), ref.x[0], n, ref.x, ref.u)
     mpc = make()
@@ -212,13 +212,13 @@ def test_infeasible_steps_fall_back_as_python(tmp_path):
     """Feasible, then infeasible (speed bound out of reach: the shifted plan, then u_ref),
     then feasible again; one step with a NaN reference entry is rejected in between."""
     kw = dict(x_min=[-np.inf, 2.0])
-    T, N = 14, 5
+    T, horizon = 14, 5
     X = np.tile([0.0, 2.5], (T, 1))
     X[3:11, 1] = 0.0  # v = 0 cannot reach v >= 2 within one period at |a| <= 1
-    xr = np.tile([1.0, 2.5], (T + N + 1, 1))
-    ur = np.full((T + N, 1), 0.3)
+    xr = np.tile([1.0, 2.5], (T + horizon + 1, 1))
+    ur = np.full((T + horizon, 1), 0.3)
     with pytest.raises(ValueError, match="NaN"):  # what Python does with such a step
-        _double_integrator(**kw).step(X[0], np.where(np.arange(2) == 1, np.nan, xr[:N + 1]))
+        _double_integrator(**kw).step(X[0], np.where(np.arange(2) == 1, np.nan, xr[:horizon + 1]))
     u_c, info_c, allocs = _replay(_double_integrator(**kw), tmp_path / "dint", X, xr, ur,
                                   bad_step=7)
     bad = info_c.pop(7)
@@ -228,12 +228,12 @@ def test_infeasible_steps_fall_back_as_python(tmp_path):
     mpc = _double_integrator(**kw)
     u_py, info_py = [], []
     for k in (k for k in range(T) if k != 7):
-        u_py.append(mpc.step(X[k], xr[k:k + N + 1], ur[k:k + N]))
+        u_py.append(mpc.step(X[k], xr[k:k + horizon + 1], ur[k:k + horizon]))
         info_py.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
     statuses = {s for s, _, _ in info_py}
     assert status_name(3) == "OSQP_PRIMAL_INFEASIBLE" and 3 in statuses and 1 in statuses
     fb = [k for k, (_, _, f) in enumerate(info_py) if f]
-    assert len(fb) >= N  # beyond the plan's moves: the reference input
+    assert len(fb) >= horizon  # beyond the plan's moves: the reference input
     assert np.isclose(u_py[fb[-1]][0], 0.3)
     _assert_same_steps(u_c, info_c, np.array(u_py), info_py, 1e-9 + solver_tolerance(mpc)[0])
     assert allocs == 0
@@ -241,10 +241,10 @@ def test_infeasible_steps_fall_back_as_python(tmp_path):
 
 def test_max_iterations_fall_back_as_python(tmp_path):
     kw = dict(max_iter=3)
-    T, N = 6, 5
+    T, horizon = 6, 5
     X = np.array([[0.0, 0.0], [0.1, 0.2], [0.3, 0.1], [0.2, -0.1], [0.0, 0.0], [0.5, 0.5]])
-    xr = np.tile([1.0, 0.0], (T + N + 1, 1))
-    ur = np.full((T + N, 1), 2.0)  # beyond the bound: the fallback is clipped to 1
+    xr = np.tile([1.0, 0.0], (T + horizon + 1, 1))
+    ur = np.full((T + horizon, 1), 2.0)  # beyond the bound: the fallback is clipped to 1
     u_py, info_py = _python_steps(lambda: _double_integrator(**kw), X, xr, ur)
     assert all(s == 7 and f == 1 for s, _, f in info_py)  # OSQP_MAX_ITER_REACHED
     np.testing.assert_array_equal(u_py, 1.0)
@@ -281,11 +281,11 @@ def test_other_settings_replay(tmp_path):
     """OSQP's own scaling, linearization about the reference, RK4 stages, no warm start."""
     kw = dict(equilibration="osqp", linearize_about="reference", discretization="rk4",
               warm_start=False, x_max=[np.inf, 1.5])
-    T, N = 12, 5
+    T, horizon = 12, 5
     rng = np.random.default_rng(3)
     X = np.column_stack([rng.uniform(-1, 1, T), rng.uniform(-1, 1, T)])
-    xr = np.column_stack([np.linspace(0, 1, T + N + 1), np.full(T + N + 1, 0.5)])
-    ur = np.zeros((T + N, 1))
+    xr = np.column_stack([np.linspace(0, 1, T + horizon + 1), np.full(T + horizon + 1, 0.5)])
+    ur = np.zeros((T + horizon, 1))
     u_py, info_py = _python_steps(lambda: _double_integrator(**kw), X, xr, ur)
     assert all(f == 0 for _, _, f in info_py)
     mpc = _double_integrator(**kw)
@@ -299,17 +299,17 @@ def test_zoh_range_guard_is_reported(lane_change, leonard):
     *_, ref, build = lane_change
     tool = _build(build / "controller")
     X = np.array([ref.x[0], ref.x[1] + [0.0, 50.0, 0.0, 0.0, 0.0], ref.x[2]])
-    N = HORIZON
+    horizon = HORIZON
     lines = [" ".join(repr(float(v)) for v in np.concatenate(
-        [X[k], ref.x[k:k + N + 1].ravel(), ref.u[k:k + N].ravel()])) for k in range(3)]
+        [X[k], ref.x[k:k + horizon + 1].ravel(), ref.u[k:k + horizon].ravel()])) for k in range(3)]
     out = subprocess.run([str(tool)], input="\n".join(lines), capture_output=True, text=True,
                          timeout=60).stdout.split("\n")[:3]
     flags = [int(line.split()[6]) for line in out]
-    mpc = S.leonard_mpc(leonard, N, jit=False)
+    mpc = S.leonard_mpc(leonard, horizon, jit=False)
     with pytest.warns(RuntimeWarning, match="ZOH exponential"):
         u_py, info_py = [], []
         for k in range(3):
-            u_py.append(mpc.step(X[k], ref.x[k:k + N + 1], ref.u[k:k + N]))
+            u_py.append(mpc.step(X[k], ref.x[k:k + horizon + 1], ref.u[k:k + horizon]))
             info_py.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
     assert flags == [0, 1, 0] and mpc.stats.expm_norm_exceeded == 1
     u_c = np.array([[float(v) for v in line.split()[:2]] for line in out])
@@ -330,6 +330,6 @@ def test_export_is_byte_stable_and_manifest_hashes_every_file(tmp_path):
     assert trees[0] == trees[1]
     manifest = json.loads(trees[0].pop("manifest.json"))
     assert manifest["sha256"] == {k: hashlib.sha256(v).hexdigest() for k, v in trees[0].items()}
-    assert manifest["sizes"]["N"] == 5 and manifest["settings"]["eps_abs"] == 1e-6
+    assert manifest["sizes"]["horizon"] == 5 and manifest["settings"]["eps_abs"] == 1e-6
     assert {"mpc.h", "mpc.c", "mpc_stage.c", "osqp/mpc_qp_workspace.c",
             "osqp/LICENSE"} <= set(trees[0])

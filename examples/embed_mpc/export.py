@@ -48,21 +48,22 @@ def reference_header(model, ref, steps: int, horizon: int) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Export Leonard's lane-change MPC and reference "
                                              "as C for examples/embed_mpc")
-    ap.add_argument("--horizon", type=int, default=50, help="MPC horizon N (default 50)")
+    ap.add_argument("--horizon", type=int, default=50, help="MPC horizon horizon (default 50)")
     ap.add_argument("--steps", type=int, default=150, help="closed-loop steps (default 150)")
     ap.add_argument("--out", type=Path, default=Path("build"), help="output folder")
     args = ap.parse_args(argv)
     if args.horizon < 1 or args.steps < 1:
         ap.error("--horizon and --steps must be >= 1")
     model = load("leonard")
-    N = args.horizon
-    ref = leonard_reference(model, "lane_change", args.steps + N + 1)
-    mpc = leonard_mpc(model, N, jit=False)
-    mpc.setup(ref.x[0], ref.x[:N + 1], ref.u[:N])
+    horizon = args.horizon
+    ref = leonard_reference(model, "lane_change", args.steps + horizon + 1)
+    mpc = leonard_mpc(model, horizon, jit=False)
+    mpc.setup(ref.x[0], ref.x[:horizon + 1], ref.u[:horizon])
     args.out.mkdir(parents=True, exist_ok=True)
     export_c(mpc, args.out / "controller")
-    (args.out / "lane_change.h").write_text(reference_header(model, ref, args.steps, N))
-    print(f"exported N = {N} controller and a {args.steps}-step lane change to {args.out}")
+    (args.out / "lane_change.h").write_text(reference_header(model, ref, args.steps, horizon))
+    print(f"exported a horizon-{horizon} controller and a {args.steps}-step lane change "
+          f"to {args.out}")
     return 0
 
 

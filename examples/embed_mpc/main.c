@@ -68,10 +68,10 @@ static double cross_track(const double *z, int k) {
     return (z[2] - r[2]) * cos(r[4]) - (z[3] - r[3]) * sin(r[4]);
 }
 
-/* Reference window of step k: x_ref rows k..k+N, then u_ref rows k..k+N-1. */
+/* Reference window of step k: x_ref rows k..k+horizon, then u_ref rows k..k+horizon-1. */
 static void window(int k, double *ref) {
-    memcpy(ref, LC_XREF + (size_t)k * MPC_NX, (MPC_N + 1) * MPC_NX * sizeof *ref);
-    memcpy(ref + (MPC_N + 1) * MPC_NX, LC_UREF + (size_t)k * MPC_NU, MPC_N * MPC_NU * sizeof *ref);
+    memcpy(ref, LC_XREF + (size_t)k * MPC_NX, (MPC_HORIZON + 1) * MPC_NX * sizeof *ref);
+    memcpy(ref + (MPC_HORIZON + 1) * MPC_NX, LC_UREF + (size_t)k * MPC_NU, MPC_HORIZON * MPC_NU * sizeof *ref);
 }
 
 static int cmp_double(const void *a, const void *b) {
@@ -94,7 +94,7 @@ static void print_state(int k, const double *z) {
 int main(void) {
     static double ref[MPC_REF_SIZE], times_us[LC_STEPS];
     double z[NZ], u[MPC_NU];
-    if (MPC_NX != NZ || LC_ROWS < LC_STEPS + MPC_N + 1) {
+    if (MPC_NX != NZ || LC_ROWS < LC_STEPS + MPC_HORIZON + 1) {
         fprintf(stderr, "controller and reference do not fit (nx %d, %d rows)\n", MPC_NX, LC_ROWS);
         return 1;
     }

@@ -13,10 +13,10 @@
 #define ONE(n) ((n) > 0 ? (n) : 1)
 #define SOLVER (&mpc_qp_solver)
 
-static double xref[(N + 1) * NX], uref[N * NU];
+static double xref[(HORIZON + 1) * NX], uref[HORIZON * NU];
 static double z[NZ], zws[NZ], zh[NZ], y[NY], yws[NY];
-static double xbar[N * NX], ubar[N * NU];
-static double vals[NV], vals_osqp[NV], cvec[N * NX], goff[ONE(N * NG)], norm[N];
+static double xbar[HORIZON * NX], ubar[HORIZON * NU];
+static double vals[NV], vals_osqp[NV], cvec[HORIZON * NX], goff[ONE(HORIZON * NG)], norm[HORIZON];
 static double q[NZ], l[NY], uu[NY], qh[NZ], lh[NY], uh[NY], vals_h[NV];
 static double A_last[NX * NX], B_last[NX * NU];
 static int have_plan, plan_age, dual_valid, initialized;
@@ -51,7 +51,7 @@ static void clip_input(const double *src, double *u) {
 
 /* Shift the last plan one stage (or restart from the reference); x_0 = measured state. */
 static void prepare_plan(const double *x0) {
-    if (have_plan && plan_age + 1 < N) {
+    if (have_plan && plan_age + 1 < HORIZON) {
         for (long i = 0; i < NZ; i++) zws[i] = z[ZMAP[i]];
         memcpy(z, zws, sizeof z);
         plan_age++;
@@ -83,23 +83,23 @@ static int linearize(const double *x0, int *expm_exceeded) {
     if (NG) c_res[3] = goff;
     if (mpc_horizon(c_arg, c_res, c_iw, c_w, 0)) return 0;
     *expm_exceeded = 0;
-    for (int k = 0; k < N; k++)
+    for (int k = 0; k < HORIZON; k++)
         if (norm[k] > EXPM_GUARD) *expm_exceeded = 1;
-    if (first_nonfinite(vals, NV) >= 0 || first_nonfinite(cvec, N * NX) >= 0 ||
-        first_nonfinite(goff, N * NG) >= 0)
+    if (first_nonfinite(vals, NV) >= 0 || first_nonfinite(cvec, HORIZON * NX) >= 0 ||
+        first_nonfinite(goff, HORIZON * NG) >= 0)
         return 0;
     if (have_plan) { /* the shift repeated x_N: roll the last stage model instead */
-        const double *last = vals + (N - 1) * STAGE_LEN;
+        const double *last = vals + (HORIZON - 1) * STAGE_LEN;
         for (long e = 0; e < NA_PAT; e++) A_last[A_ROW[e] * NX + A_COL[e]] = last[e];
         for (long e = 0; e < NB_PAT; e++) B_last[B_ROW[e] * NU + B_COL[e]] = last[B_OFF + e];
         double xn[NX];
         for (int i = 0; i < NX; i++) {
             double a = 0.0, b = 0.0;
-            for (int j = 0; j < NX; j++) a += A_last[i * NX + j] * X_(N - 1)[j];
-            for (int j = 0; j < NU; j++) b += B_last[i * NU + j] * U_(N - 1)[j];
-            xn[i] = a + b + cvec[(N - 1) * NX + i];
+            for (int j = 0; j < NX; j++) a += A_last[i * NX + j] * X_(HORIZON - 1)[j];
+            for (int j = 0; j < NU; j++) b += B_last[i * NU + j] * U_(HORIZON - 1)[j];
+            xn[i] = a + b + cvec[(HORIZON - 1) * NX + i];
         }
-        memcpy(X_(N), xn, sizeof xn);
+        memcpy(X_(HORIZON), xn, sizeof xn);
     }
     return 1;
 }
@@ -108,20 +108,20 @@ static int linearize(const double *x0, int *expm_exceeded) {
 static void fill_step_data(const double *x0) {
     memcpy(l, x0, NX * sizeof *l);
     memcpy(uu, x0, NX * sizeof *uu);
-    for (long i = 0; i < N * NX; i++) l[ROW_DYN + i] = uu[ROW_DYN + i] = -cvec[i];
-    for (long i = 0; i < N * NG; i++) {
+    for (long i = 0; i < HORIZON * NX; i++) l[ROW_DYN + i] = uu[ROW_DYN + i] = -cvec[i];
+    for (long i = 0; i < HORIZON * NG; i++) {
         l[ROW_G + i] = GMIN[i] - goff[i];
         uu[ROW_G + i] = GMAX[i] - goff[i];
     }
-    for (int k = 0; k <= N; k++) {
-        const double *W = k < N ? QM2 : PM2;
+    for (int k = 0; k <= HORIZON; k++) {
+        const double *W = k < HORIZON ? QM2 : PM2;
         for (int j = 0; j < NX; j++) {
             double s = 0.0;
             for (int i = 0; i < NX; i++) s += xref[k * NX + i] * W[i * NX + j];
             q[k * NX + j] = s;
         }
     }
-    for (int k = 0; k < N; k++)
+    for (int k = 0; k < HORIZON; k++)
         for (int j = 0; j < NU; j++) {
             double s = 0.0;
             for (int i = 0; i < NU; i++) s += uref[k * NU + i] * RM2[i * NU + j];
@@ -196,7 +196,7 @@ int mpc_step(const double *x, const double *ref, double *u, mpc_info *info) {
     }
     if (!initialized) init_once();
     memcpy(xref, ref, sizeof xref);
-    memcpy(uref, ref + (N + 1) * NX, sizeof uref);
+    memcpy(uref, ref + (HORIZON + 1) * NX, sizeof uref);
     prepare_plan(x);
     int ret;
     if (!linearize(x, &info->expm_norm_exceeded)) {
