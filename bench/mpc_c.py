@@ -17,7 +17,8 @@ steps; LTI stages, so no refactorization)
     the export's ``mpc_replay`` (C timing around ``mpc_step`` only); ``Python`` (ours),
     CasADi ``qpsol`` + osqp and do-mpc (IPOPT) as in ``bench/mpc.py``.
 
-Each C run is repeated ``--repeat`` times (times pooled: this is a shared machine). The
+Each C run is repeated ``--repeat`` times (times pooled: this is a shared machine; the lane
+change also shows each step's fastest repeat, i.e. the time without preemption). The
 largest input difference of C against Python is printed (both take the same OSQP steps).
 Timings only; nothing here asserts.
 """
@@ -67,7 +68,7 @@ def lane_change(horizon: int, repeat: int, cflags: str, work: Path) -> dict:
         lines = subprocess.run([str(out)], check=True, capture_output=True,
                                text=True).stdout.strip().splitlines()
         rows = [line.split() for line in lines[:-2]]
-        c_us += [float(r[-1]) for r in rows]
+        c_us.append([float(r[-1]) for r in rows])
         u_c = np.array([[float(v) for v in r[8:10]] for r in rows])
         summary = json.loads(lines[-1])
     model = load("leonard")
@@ -78,7 +79,9 @@ def lane_change(horizon: int, repeat: int, cflags: str, work: Path) -> dict:
         res = run_closed_loop(S.leonard_mpc(model, horizon, jit=True), plant, ref.x[0], LANE_STEPS,
                               ref.x, ref.u)
         py_us += list(1e6 * res.step_time[1:])
-    return {"horizon": horizon, "c": _stats(np.array(c_us)), "python": _stats(np.array(py_us)),
+    c_us = np.array(c_us)  # (repeat, steps)
+    return {"horizon": horizon, "c": _stats(c_us.ravel()), "c_min": _stats(c_us.min(axis=0)),
+            "python": _stats(np.array(py_us)),
             "max_cross_track_m": summary["max_cross_track_m"],
             "max_u_difference": float(np.abs(u_c - res.u).max())}
 
@@ -131,12 +134,15 @@ def _cell(st: dict | None) -> str:
 
 def _print(lane: list[dict], lin: list[dict]) -> None:
     print(f"\nLane change (nonlinear model, LTV, {LANE_STEPS} steps)  [us: median p99]")
-    print(f"{'horizon':>7} | {'C':^17} | {'Python':^17} | {'x faster':>8} | {'max|du| C-Py':>12} | "
-          "max cross-track")
+    print(f"{'horizon':>7} | {'C':^17} | {'C per-step min':^17} | {'Python':^17} | "
+          f"{'x faster':>8} | {'max|du| C-Py':>12} | max cross-track")
     for r in lane:
         sp = r["python"]["median_us"] / r["c"]["median_us"]
-        print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['python'])} | {sp:7.1f}x | "
-              f"{r['max_u_difference']:12.2e} | {r['max_cross_track_m']:.4f} m")
+        print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['c_min'])} | "
+              f"{_cell(r['python'])} | {sp:7.1f}x | {r['max_u_difference']:12.2e} | "
+              f"{r['max_cross_track_m']:.4f} m")
+    print("(C per-step min: each step's fastest of the repeats, then median and p99 over the "
+          "steps: the time without the other processes of a shared machine)")
     print("\nLinear bench problem (LTI, 200 steps)  [us: median p99]")
     print(f"{'horizon':>7} | {'C (replay)':^17} | {'Python (ours)':^17} | {'qpsol+osqp':^17} | "
           f"{'do-mpc':^17} | {'max|du| C-Py':>12}")
@@ -144,9 +150,9 @@ def _print(lane: list[dict], lin: list[dict]) -> None:
         print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['python'])} | "
               f"{_cell(r['casadi_osqp'])} | {_cell(r['do_mpc'])} | {r['max_u_difference']:12.2e}")
     row = next((r for r in lane if r["horizon"] == 50), None)
-    if row:
-        med, p99 = row["c"]["median_us"], row["c"]["p99_us"]
-        print(f"\ntarget horizon=50 lane change in C: median {med:.1f} us ("
+    for key, label in (("c", "pooled"), ("c_min", "per-step min")) if row else ():
+        med, p99 = row[key]["median_us"], row[key]["p99_us"]
+        print(f"target (horizon 50, lane change, C, {label}): median {med:.1f} us ("
               f"{'under' if med < 60 else 'OVER'} 60 us), p99 {p99 / med:.2f}x the median ("
               f"{'under' if p99 < 2 * med else 'OVER'} 2x)")
 
