@@ -16,7 +16,7 @@ from itertools import combinations
 import numpy as np
 import sympy as sp
 
-from .equations import Equations, Symbols, sample_states, solve_numeric
+from .equations import Equations, Symbols, sample_states, solve_numeric, system_function
 from .model import Model, ModelError
 
 DEFAULT_TOL = 1e-10
@@ -41,7 +41,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], samples: int = 24,
-               seed: int = 0, tol: float = DEFAULT_TOL) -> list[PairResult]:
+               seed: int = 0, tol: float = DEFAULT_TOL, signals=None) -> list[PairResult]:
     """Compare every method pair per mode; returns the worst residual of each comparison.
 
     Parameters
@@ -55,15 +55,17 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
         Seed of the random generator (fixed, so the manifest is reproducible).
     tol : float
         Largest accepted relative residual.
+    signals : spatial.Signals, optional
+        The SX symbols of equations derived on the CasADi route (evaluated as SX functions).
     """
     rng = np.random.default_rng(seed)
-    states = sample_states(model, rng, samples)
+    states = sample_states(model, rng, samples, signals=signals)
     results: list[PairResult] = []
     for mode in sorted({mode for _, mode in equations}):
         eqs = {meth: e for (meth, md), e in equations.items() if md == mode}
         ninp = len(next(iter(eqs.values())).inputs)
         u_values = [rng.normal(scale=5.0, size=ninp) for _ in states]
-        sol = {meth: solve_numeric(model, e, states, u_values) for meth, e in eqs.items()}
+        sol = {meth: solve_numeric(model, e, states, u_values, signals) for meth, e in eqs.items()}
         n, m = model_dims(model)
         for a, b in combinations(sorted(eqs), 2):
             res = max(_rel(x[:n], y[:n]) for x, y in zip(sol[a], sol[b]))
@@ -72,12 +74,12 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
                 res = max(_rel(x[n:n + m], y[n:n + m]) for x, y in zip(sol[a], sol[b]))
                 results.append(PairResult(mode, f"{a}~{b}", "lambda", res))
         if m and "kane" in eqs and "lagrange" in eqs:
-            results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode)
-            if n <= SYMBOLIC_MAX_COORDINATES:
+            results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals)
+            if n <= SYMBOLIC_MAX_COORDINATES and signals is None:
                 results += _reduced_symbolic(model, eqs["lagrange"], eqs["kane"], mode)
         for meth, e in eqs.items():
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
-                                      _constraint_residual(model, e, states, sol[meth])))
+                                      _constraint_residual(model, states, sol[meth], signals)))
     for r in results:
         if not r.residual <= tol:
             raise CrossCheckError(f"cross-check failed for model {model.name!r}, mode {r.mode!r}: "
@@ -87,18 +89,28 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
 
 
 def model_dims(model: Model) -> tuple[int, int]:
-    return len(model.q), len(model.constraints)
+    return len(model.q), model.n_constraints
 
 
-def _constraint_residual(model: Model, eqs: Equations, states: list[dict], sol: list[np.ndarray]) -> float:
-    """|A qdd + Adot qd| relative to |Adot qd|: each method must satisfy the constraints."""
+def _constraint_functions(model: Model, signals):
+    """(q, qd, p) -> (A, Adot qd) as numpy arrays."""
+    if signals is not None:
+        import casadi as ca
+
+        f = ca.Function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
+        return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
     sym = Symbols.of(model)
     A = sym.plain(model, model.constraint_rows())
-    if not A.rows:
-        return 0.0
     Adot_qd = sp.Matrix([sum(A.diff(qk)[i, :].dot(sp.Matrix(sym.qd)) * qdk for qk, qdk in zip(sym.q, sym.qd))
                          for i in range(A.rows)])
-    f = sp.lambdify([sym.q, sym.qd, model.param_symbols], [A, Adot_qd], "numpy")
+    return sp.lambdify([sym.q, sym.qd, model.param_symbols], [A, Adot_qd], "numpy")
+
+
+def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], signals) -> float:
+    """|A qdd + Adot qd| relative to |Adot qd|: each method must satisfy the constraints."""
+    if not model.n_constraints:
+        return 0.0
+    f = _constraint_functions(model, signals)
     worst = 0.0
     for s, z in zip(states, sol):
         Am, b = (np.asarray(v, dtype=float) for v in f(s["q"], s["qd"], [s["p"][p] for p in model.param_symbols]))
@@ -107,29 +119,28 @@ def _constraint_residual(model: Model, eqs: Equations, states: list[dict], sol: 
 
 
 def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[dict], u_values: list,
-                   mode: str) -> list[PairResult]:
+                   mode: str, signals=None) -> list[PairResult]:
     """Kane's p reduced equations equal Lagrange's projected on the independent speeds.
 
     With qd = S nu (S = [I; -A_d^-1 A_i] in coordinate order), Kane's rows are
     S^T (M qdd + h - Q) = 0; compare the reduced mass matrix S^T M S and the rest.
     """
-    sym = Symbols.of(model)
     n, m = model_dims(model)
     p = n - m
     ind, dep = kane.pieces["independent"], kane.pieces["dependent"]
-    args = [sym.q, sym.qd, lag.inputs, model.param_symbols]
-    fl = sp.lambdify(args, [lag.matrix[:n, :n], lag.rhs[:n, :]], "numpy")
-    fk = sp.lambdify(args, [kane.matrix[:p, :], kane.rhs[:p, :]], "numpy")
-    fA = sp.lambdify([sym.q, model.param_symbols], sym.plain(model, model.constraint_rows()), "numpy")
+    fl, fk = system_function(model, lag, signals), system_function(model, kane, signals)
+    fA = _constraint_functions(model, signals)
     worst_m, worst_f = 0.0, 0.0
     for s, u in zip(states, u_values):
         pv = [s["p"][k] for k in model.param_symbols]
-        A = np.asarray(fA(s["q"], pv), dtype=float)
+        A = np.asarray(fA(s["q"], s["qd"], pv)[0], dtype=float)
         S = np.zeros((n, p))
         S[ind, :] = np.eye(p)
         S[dep, :] = -np.linalg.solve(A[:, dep], A[:, ind])
-        ML, bL = (np.asarray(v, dtype=float) for v in fl(s["q"], s["qd"], u, pv))
-        MK, bK = (np.asarray(v, dtype=float) for v in fk(s["q"], s["qd"], u, pv))
+        KL, rL = fl(s["q"], s["qd"], u, pv)
+        KK, rK = fk(s["q"], s["qd"], u, pv)
+        ML, bL = KL[:n, :n], rL[:n]
+        MK, bK = KK[:p, :], rK[:p]
         worst_m = max(worst_m, _rel(MK @ S, S.T @ ML @ S))
         worst_f = max(worst_f, _rel(bK.ravel(), S.T @ bL.ravel()))
     return [PairResult(mode, "kane~lagrange", "reduced mass matrix S^T M S", worst_m),

@@ -19,7 +19,7 @@ import casadi as ca
 import sympy as sp
 
 from . import laws, partition
-from .equations import Symbols
+from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
 
@@ -59,14 +59,17 @@ class _Signals:
 def build_functions(d: Derivation) -> list[Emitted]:
     """All functions of a model, in a fixed order."""
     md = d.model
-    sig = _Signals(d)
+    sig = d.signals if d.signals is not None else _Signals(d)
     q, qd, p = sig.q, sig.qd, sig.p
     lag = d.lagrange("torque")
-    pc = lag.pieces
     n, m = lag.n, lag.m
-    conv = sig.converter(d, "torque")
-    M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = conv.matrices(
-        [pc["M"], pc["G"], pc["Mdot_qd"], pc["Q0"], pc["D"], pc["A"], pc["Adot_qd"], sp.Matrix([pc["T"]])])
+    names = ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T")
+    if lag.sx is not None:  # the CasADi route: already SX in the signals
+        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in names)
+    else:
+        pc = lag.pieces
+        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = sig.converter(d, "torque").matrices(
+            [pc[k] for k in names[:-1]] + [sp.Matrix([pc["T"]])])
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc):
@@ -82,11 +85,17 @@ def build_functions(d: Derivation) -> list[Emitted]:
     add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.")
     add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.")
     add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).")
+    if lag.sx is not None and md.gravity_field is not None:
+        add("potential_energy", [("q", q), ("p", p)], [("V", lag.sx["V"])], "Potential energy of gravity V(q).")
+    if md.holonomic_constraints:
+        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.sx["f"])],
+            f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "
+            "constraint manifold).")
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if ("lagrange", mode) not in d.equations:
             continue
         e = d.lagrange(mode)
-        K, r = sig.converter(d, mode).matrices([e.matrix, e.rhs])
+        K, r = (e.sx["matrix"], e.sx["rhs"]) if e.sx is not None else sig.converter(d, mode).matrices([e.matrix, e.rhs])
         z = solve_kkt(K, r, n, m)
         um = sig.u[mode]
         what = "input torques/forces" if mode == "torque" else "motor voltages"
@@ -94,7 +103,8 @@ def build_functions(d: Derivation) -> list[Emitted]:
             f"Constrained accelerations qdd from the KKT system, {what} u.")
         if m:
             add(f"multipliers{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("lam", z[n:n + m])],
-                f"Reaction forces of the no-slip constraints along their directions [N], {what} u.")
+                f"Reaction forces of the {'' if md.holonomic_constraints else 'no-slip '}constraints along their "
+                f"directions [N], {what} u.")
     h = Mdot_qd - G - Q0
     if md.partition is not None:
         _partition_functions(md, sig, M, h, D, A, Adot_qd, add)
@@ -104,16 +114,21 @@ def build_functions(d: Derivation) -> list[Emitted]:
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if mode in d.linear:
             lin = d.linear[mode]
-            Fm, Gm = SympyToCasADi(sig.base).matrices([lin.F, lin.G])
+            Fm, Gm = _as_sx(sig, [lin.F, lin.G])
             add(f"linear_model{suffix}", [("p", p)], [("F", Fm), ("G", Gm)],
                 f"Linearization about the nominal trajectory, states {[str(s) for s in lin.states]}.")
             (u0,) = SympyToCasADi(sig.base).matrices([sp.Matrix(lin.nominal_inputs)])
             add(f"nominal_input{suffix}", [("p", p)], [("u0", u0)],
                 "Inputs that hold the nominal trajectory steady (the linearization point).")
+            so = lin.second_order
+            if so is not None and mode == "torque":
+                add(so["name"], [("p", p)], [(k, so[k]) for k in ("M", "C1", "K0", "K2")],
+                    f"M qdd + s C1 qd + (g K0 + s^2 K2) q = u of the linear model, q = "
+                    f"{[str(s) for s in lin.states[:len(lin.states) // 2]]}.")
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
         names = list(lin.outputs)
-        mats = SympyToCasADi(sig.base).matrices([lin.outputs[k] for k in names])
+        mats = _as_sx(sig, [lin.outputs[k] for k in names])
         add("output_matrix", [("p", p)], list(zip(names, mats)), "Linearized output matrices per sensor set.")
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
@@ -124,20 +139,11 @@ def build_functions(d: Derivation) -> list[Emitted]:
     return out
 
 
-def solve_kkt(K: ca.SX, r: ca.SX, n: int, m: int) -> ca.SX:
-    """Solve ``[[M, -A^T], [A, 0]] [qdd; lam] = [b; c]`` through the Schur complement.
-
-    Eliminating qdd = M^-1 (b + A^T lam) first keeps the symbolic solves on the SPD mass
-    matrix; a symbolic QR of the whole indefinite KKT matrix loses three digits (measured
-    1.7e-11 against 2e-14 relative for Leonard) and costs more instructions.
-    """
-    if m == 0:
-        return ca.solve(K, r)
-    M, At, A = K[:n, :n], -K[:n, n:], K[n:, :n]
-    b, c = r[:n], r[n:]
-    Mi_At, Mi_b = ca.solve(M, At), ca.solve(M, b)
-    lam = ca.solve(A @ Mi_At, c - A @ Mi_b)
-    return ca.vertcat(Mi_b + Mi_At @ lam, lam)
+def _as_sx(sig, mats: list) -> list:
+    """Matrices that are already SX pass; SymPy ones are converted jointly."""
+    if all(isinstance(mt, ca.SX) for mt in mats):
+        return mats
+    return SympyToCasADi(sig.base).matrices(mats)
 
 
 def _sym_like(f: ca.Function, i: int) -> ca.SX:
@@ -270,7 +276,9 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
         "independent_speeds": [str(v.args[0].func) + "_d" for v in md.independent_speeds],
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())
                    if meth == "lagrange"},
-        "constraints": [c.name for c in md.constraints],
+        "constraints": [c.name for c in md.constraints] + [h.name for h in md.holonomic_constraints],
+        **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
+           if md.holonomic_constraints else {}),
         "parameters": [{"name": p.name, "default": p.default, "unit": p.unit, "doc": p.doc} for p in md.parameters],
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],

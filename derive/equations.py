@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 import sympy as sp
 
@@ -36,6 +37,8 @@ class Equations:
     rhs: sp.Matrix
     inputs: list
     pieces: dict = field(default_factory=dict)  # Lagrange: M, Mdot_qd, G, Q0, D, A, Adot_qd, T
+    # the CasADi route (spatial models): matrix, rhs and the Lagrange pieces as SX; then matrix/rhs are None
+    sx: dict | None = None
 
 
 @dataclass
@@ -115,19 +118,21 @@ def linear_split(exprs: sp.Matrix, unknowns: list) -> tuple[sp.Matrix, sp.Matrix
     return matrix, rhs
 
 
-def sample_states(model: Model, rng: np.random.Generator, count: int) -> list[dict]:
+def sample_states(model: Model, rng: np.random.Generator, count: int, signals=None) -> list[dict]:
     """Random states on the constraint manifold and random parameter sets.
 
     The first samples use the defaults and the model's ``crosscheck_parameters`` sets exactly;
     the others scale every non-zero parameter by U(0.6, 1.4) and set zero ones to U(-0.5, 0.5);
-    coordinates are U(-pi, pi), independent speeds N(0, 1), dependent speeds solved from A qd = 0.
+    coordinates are U(-s, s) (``s = model.crosscheck_spread``), dependent coordinates solved from
+    the holonomic constraints by Newton's method (a draw without a solution is drawn again),
+    independent speeds N(0, 1), dependent speeds solved from A qd = 0.
     """
-    sym = Symbols.of(model)
-    A = sym.plain(model, model.constraint_rows())
-    A_fn = sp.lambdify([sym.q, model.param_symbols], A, "numpy")
-    ind, dep = model.speed_indices()
+    A_fn, hol = _constraint_numerics(model, signals)
+    ind = [model.qd.index(v) for v in model.independent_speeds] if model.n_constraints else list(range(len(model.q)))
+    dep = [i for i in range(len(model.q)) if i not in ind]
     names = [p.name for p in model.parameters]
     exact = [{}] + list(model.crosscheck_parameters)  # the defaults and the declared sets, unperturbed
+    spread = model.crosscheck_spread
     samples = []
     for k in range(count):
         base = dict(model.defaults)
@@ -137,27 +142,114 @@ def sample_states(model: Model, rng: np.random.Generator, count: int) -> list[di
         else:
             # scale non-zero parameters; zero defaults (angles, offsets) get an additive perturbation
             pvals = {s: v * rng.uniform(0.6, 1.4) if v != 0 else rng.uniform(-0.5, 0.5) for s, v in base.items()}
-        q = rng.uniform(-np.pi, np.pi, len(model.q))
+        pv = [pvals[s] for s in model.param_symbols]
+        q = rng.uniform(-spread, spread, len(model.q))
+        if hol is not None:
+            for _ in range(50):
+                solved = hol(q, pv)
+                if solved is not None:
+                    q = solved
+                    break
+                q = rng.uniform(-spread, spread, len(model.q))
+            else:
+                raise ModelError(f"model {model.name!r}: no configuration satisfying the holonomic constraints was "
+                                 "found in 50 random draws; is crosscheck_spread too large?")
         qd = np.zeros(len(model.q))
         qd[ind] = rng.normal(size=len(ind))
         if dep:
-            Am = np.asarray(A_fn(q, [pvals[s] for s in model.param_symbols]), dtype=float)
+            Am = np.asarray(A_fn(q, pv), dtype=float)
             qd[dep] = np.linalg.solve(Am[:, dep], -Am[:, ind] @ qd[ind])
         samples.append({"q": q, "qd": qd, "p": pvals})
     return samples
 
 
-def solve_numeric(model: Model, eqs: Equations, samples: list[dict], u_values: list[np.ndarray]) -> list[np.ndarray]:
-    """Solve ``matrix z = rhs`` at each sample; returns z per sample (qdd first, then lam)."""
-    sym = Symbols.of(model)
-    args = [sym.q, sym.qd, eqs.inputs, model.param_symbols]
-    f = sp.lambdify(args, [eqs.matrix, eqs.rhs], "numpy")
+def _constraint_numerics(model: Model, signals):
+    """A(q, p) as a callable, and a Newton solver for the dependent coordinates (or None)."""
+    if signals is None:
+        sym = Symbols.of(model)
+        A = sym.plain(model, model.constraint_rows())
+        return sp.lambdify([sym.q, model.param_symbols], A, "numpy"), None
+    import casadi as ca
+
+    fA = ca.Function("A", [signals.q, signals.p], [signals.A])
+    if not model.holonomic_constraints:
+        return (lambda q, p: fA(q, p).full()), None
+    dep = [model.q.index(c) for c in model.dependent_coordinates]
+    f = signals.holonomic
+    fJ = ca.Function("f", [signals.q, signals.p], [f, ca.jacobian(f, signals.q)[:, dep]])
+    guess = nominal_guess(model)
+
+    def solve(q, p):
+        q = np.array(q, dtype=float)
+        q[dep] = [g(p) for g in guess]
+        for _ in range(40):
+            r, J = (np.asarray(v, dtype=float) for v in fJ(q, p))
+            if np.max(np.abs(r)) < 1e-14:
+                return q
+            try:
+                q[dep] -= np.linalg.solve(J, r.ravel())
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(q)):
+                return None
+        r = np.asarray(fJ(q, p)[0], dtype=float)
+        return q if np.max(np.abs(r)) < 1e-12 else None
+
+    return (lambda q, p: fA(q, p).full()), solve
+
+
+def nominal_guess(model: Model) -> list:
+    """Starting values p -> q_dep for the dependent coordinates: the nominal at t = 0, else 0."""
     out = []
-    for s, u in zip(samples, u_values):
-        K, r = f(s["q"], s["qd"], u, [s["p"][p] for p in model.param_symbols])
-        out.append(np.linalg.solve(np.asarray(K, dtype=float), np.asarray(r, dtype=float).ravel()))
+    lin = model.linearization
+    for c in model.dependent_coordinates:
+        if lin is not None and c in lin.nominal:
+            expr = sp.sympify(lin.nominal[c]).subs(T, 0)
+            out.append(sp.lambdify([model.param_symbols], expr, "math"))
+        else:
+            out.append(lambda p: 0.0)
     return out
 
 
+def system_function(model: Model, eqs: Equations, signals=None):
+    """(q, qd, u, p) -> (K, r) as numpy arrays: an SX function on the CasADi route, lambdify otherwise."""
+    if eqs.sx is not None:
+        import casadi as ca
+
+        f = ca.Function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
+                        [eqs.sx["matrix"], eqs.sx["rhs"]])
+        return lambda q, qd, u, p: tuple(np.asarray(v.full(), dtype=float) for v in f(q, qd, u, p))
+    sym = Symbols.of(model)
+    f = sp.lambdify([sym.q, sym.qd, eqs.inputs, model.param_symbols], [eqs.matrix, eqs.rhs], "numpy")
+    return lambda q, qd, u, p: tuple(np.asarray(v, dtype=float) for v in f(q, qd, u, p))
+
+
+def solve_numeric(model: Model, eqs: Equations, samples: list[dict], u_values: list[np.ndarray],
+                  signals=None) -> list[np.ndarray]:
+    """Solve ``matrix z = rhs`` at each sample; returns z per sample (qdd first, then lam)."""
+    f = system_function(model, eqs, signals)
+    out = []
+    for s, u in zip(samples, u_values):
+        K, r = f(s["q"], s["qd"], u, [s["p"][p] for p in model.param_symbols])
+        out.append(np.linalg.solve(K, r.ravel()))
+    return out
+
+
+def solve_kkt(K: ca.SX, r: ca.SX, n: int, m: int) -> ca.SX:
+    """Solve ``[[M, -A^T], [A, 0]] [qdd; lam] = [b; c]`` through the Schur complement.
+
+    Eliminating qdd = M^-1 (b + A^T lam) first keeps the symbolic solves on the SPD mass
+    matrix; a symbolic QR of the whole indefinite KKT matrix loses three digits (measured
+    1.7e-11 against 2e-14 relative for Leonard) and costs more instructions.
+    """
+    if m == 0:
+        return ca.solve(K, r)
+    M, At, A = K[:n, :n], -K[:n, n:], K[n:, :n]
+    b, c = r[:n], r[n:]
+    Mi_At, Mi_b = ca.solve(M, At), ca.solve(M, b)
+    lam = ca.solve(A @ Mi_At, c - A @ Mi_b)
+    return ca.vertcat(Mi_b + Mi_At @ lam, lam)
+
+
 __all__ = ["Equations", "Symbols", "MODES", "mode_inputs", "mode_loads", "motor_substitution", "has_mode",
-           "set_velocities", "linear_split", "sample_states", "solve_numeric"]
+           "set_velocities", "linear_split", "sample_states", "solve_numeric", "system_function", "solve_kkt"]

@@ -17,6 +17,7 @@ import sympy as sp
 
 from .equations import Equations, Symbols
 from .model import T, Model, ModelError
+from .sym2casadi import SympyToCasADi
 
 
 @dataclass
@@ -28,6 +29,7 @@ class LinearModel:
     outputs: dict  # name -> H matrix
     nominal_inputs: list
     states: list
+    second_order: dict | None = None  # name, M, C1, K0, K2 (SX in the parameters)
 
 
 def dependent_speed_map(model: Model, sym: Symbols) -> dict:
@@ -114,3 +116,174 @@ def _nominal_inputs(model: Model, lin, eqs: Equations, K, r, nominal: dict, ind:
     if not sol:
         raise ModelError(f"model {model.name!r}: no input keeps the nominal trajectory steady; give nominal_inputs")
     return [sp.simplify(sol[0].get(ui, 0)) for ui in u]
+
+
+# ---- the CasADi route: exact AD Jacobians of the SX equations -----------------------------
+def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
+    """Linearize SX equations about ``model.linearization`` by algorithmic differentiation.
+
+    States are independent coordinates and independent speeds (dependent coordinates follow the
+    holonomic constraints to first order, dependent speeds the velocity constraints); the
+    declared states may be a subset when the others do not enter their rates (checked).
+    ``F``, ``G`` and the output matrices are SX functions of the parameters.
+    """
+    import casadi as ca
+
+    from .equations import solve_kkt
+    from .spatial import independent_indices, projection
+
+    lin = model.linearization
+    _check_nominal(model, lin)
+    sym = Symbols.of(model)
+    n, m = len(model.q), model.n_constraints
+    ind, _ = independent_indices(model)
+    qdep = [model.q.index(c) for c in model.dependent_coordinates]
+    qind = [i for i in range(n) if i not in qdep]
+    full = [sym.q[i] for i in qind] + [sym.qd[i] for i in ind]
+    declared = [sym.plain(model, s) for s in lin.states]
+    wrong = [s for s in declared if s not in full]
+    if wrong or len(set(declared)) != len(declared):
+        raise ModelError(f"model {model.name!r}: linearization states must be independent coordinates and "
+                         f"independent speeds (dependent coordinates {model.dependent_coordinates} follow from the "
+                         f"constraints), got {declared}")
+    pconv = SympyToCasADi({s: sig.base[s] for s in model.param_symbols})
+    nom = {sym.plain(model, k): sp.sympify(sym.plain(model, v)).subs(T, 0) for k, v in lin.nominal.items()}
+    q0, qd0 = pconv.matrices([sp.Matrix([nom[s] for s in sym.q]), sp.Matrix([nom[s] for s in sym.qd])])
+    _check_holonomic_nominal(model, lin, sig)
+    delta, nu, du = ca.SX.sym("dq", len(qind)), ca.SX.sym("dnu", len(ind)), ca.SX.sym("du", len(eqs.inputs))
+    E = ca.SX.zeros(n, len(qind))
+    for j, i in enumerate(qind):
+        E[i, j] = 1
+    if qdep:
+        Jf = ca.substitute(ca.jacobian(sig.holonomic, sig.q), sig.q, q0)
+        E[qdep, :] = -ca.solve(Jf[:, qdep], Jf[:, qind])  # tangent of the constraint manifold
+    q = q0 + E @ delta
+    qd = projection(ca.substitute(sig.A, sig.q, q), ind, [i for i in range(n) if i not in ind]) @ (qd0[ind] + nu) \
+        if m else qd0 + nu
+    u0 = _nominal_inputs_sx(model, lin, eqs, sig, q0, qd0)
+    K = ca.substitute(eqs.sx["matrix"], ca.vertcat(sig.q, sig.qd), ca.vertcat(q, qd))
+    r = ca.substitute(eqs.sx["rhs"], ca.vertcat(sig.q, sig.qd, sig.u[eqs.mode]), ca.vertcat(q, qd, u0 + du))
+    z = solve_kkt(K, r, n, m)
+    xdot = ca.vertcat(qd[qind], z[ind])
+    X = ca.vertcat(delta, nu)
+    at = ca.vertcat(X, du)
+    zero = ca.DM.zeros(at.shape)
+    F = ca.substitute(ca.jacobian(xdot, X), at, zero)
+    G = ca.substitute(ca.jacobian(xdot, du), at, zero)
+    pick = [full.index(s) for s in declared]
+    _check_closed(model, F, G, pick, sig, full)
+    Fs, Gs = F[pick, pick], G[pick, :]
+    outputs = {}
+    for name, members in lin.outputs.items():
+        y = sig.converter(eqs.mode).matrices([sp.Matrix([sym.plain(model, model.outputs[k]) for k in members])])[0]
+        y = ca.substitute(y, ca.vertcat(sig.q, sig.qd), ca.vertcat(q, qd))
+        outputs[name] = ca.substitute(ca.jacobian(y, X), at, zero)[:, pick]
+    out = LinearModel(Fs, Gs, outputs, [str(v) for v in _nominal_input_values(lin, eqs)], declared)
+    if lin.second_order is not None:
+        out.second_order = second_order_split(model, Fs, Gs, sig, lin.second_order)
+    return out
+
+
+def _nominal_input_values(lin, eqs: Equations) -> list:
+    return [sp.sympify((lin.nominal_inputs or {}).get(u, 0)) for u in eqs.inputs]
+
+
+def _nominal_inputs_sx(model: Model, lin, eqs: Equations, sig, q0, qd0):
+    """The declared nominal inputs, checked steady (independent accelerations zero) at the defaults."""
+    import casadi as ca
+    import numpy as np
+
+    from .equations import solve_kkt
+    from .spatial import independent_indices
+
+    if eqs.inputs and lin.nominal_inputs is None:
+        raise ModelError(f"model {model.name!r}: give nominal_inputs for the linearization (the CasADi route does "
+                         "not solve for them)")
+    u0 = SympyToCasADi({s: sig.base[s] for s in model.param_symbols}).matrices(
+        [sp.Matrix(_nominal_input_values(lin, eqs)) if eqs.inputs else sp.zeros(0, 1)])[0]
+    ind, _ = independent_indices(model)
+    n, m = len(model.q), model.n_constraints
+    z = solve_kkt(eqs.sx["matrix"], eqs.sx["rhs"], n, m)
+    f = ca.Function("acc", [sig.q, sig.qd, sig.u[eqs.mode], sig.p], [z[ind]])
+    pv = [model.defaults[s] for s in model.param_symbols]
+    fq = ca.Function("nom", [sig.p], [q0, qd0, u0])
+    acc = np.asarray(f(*fq(pv), pv)).ravel()
+    scale = max(1.0, float(np.max(np.abs(np.asarray(fq(pv)[1])))))
+    if np.max(np.abs(acc), initial=0.0) > 1e-9 * scale:
+        raise ModelError(f"model {model.name!r}: the nominal motion is not steady with inputs "
+                         f"{_nominal_input_values(lin, eqs)}: independent accelerations {acc.tolist()} at the defaults")
+    return u0
+
+
+def _check_holonomic_nominal(model: Model, lin, sig) -> None:
+    """The nominal configuration must satisfy every holonomic constraint (at t = 0 and t = 1)."""
+    if not model.holonomic_constraints:
+        return
+    import casadi as ca
+    import numpy as np
+
+    f = ca.Function("f", [sig.q, sig.p], [sig.holonomic])
+    pv = [model.defaults[s] for s in model.param_symbols]
+    for t in (0, 1):
+        q0 = [float(sp.sympify(lin.nominal[qi]).subs(T, t).subs(model.defaults)) for qi in model.q]
+        res = np.asarray(f(q0, pv)).ravel()
+        for h, r in zip(model.holonomic_constraints, res):
+            if not abs(r) <= 1e-10:
+                raise ModelError(f"model {model.name!r}: the nominal trajectory violates holonomic constraint "
+                                 f"{h.name!r} (residual {r:.3e} at t = {t}, default parameters); fix the nominal "
+                                 f"value of {h.dependent} so that the constraint holds")
+
+
+def _check_closed(model: Model, F, G, pick: list[int], sig, full: list) -> None:
+    """Leaving states out is exact only when they do not enter the kept states' rates."""
+    import casadi as ca
+    import numpy as np
+
+    rest = [i for i in range(F.shape[1]) if i not in pick]
+    if not rest:
+        return
+    f = ca.Function("F", [sig.p], [F])
+    for scale in (1.0, 1.13):
+        pv = [model.defaults[s] * scale for s in model.param_symbols]
+        Fv = np.asarray(f(pv))
+        block = Fv[np.ix_(pick, rest)]
+        tol = 1e-9 * max(1.0, np.max(np.abs(Fv[np.ix_(pick, pick)])))
+        if np.max(np.abs(block)) > tol:
+            i, j = np.unravel_index(np.argmax(np.abs(block)), block.shape)
+            raise ModelError(f"model {model.name!r}: the linearization leaves out {full[rest[j]]}, but it enters the "
+                             f"rate of {full[pick[i]]} ({block[i, j]:.3e}); keep it among the states")
+
+
+def second_order_split(model: Model, F, G, sig, spec: dict) -> dict:
+    """``M qdd + s C1 qd + (g K0 + s^2 K2) q = u`` from ``Xdot = F X + G u`` with X = [q, qd].
+
+    ``M = (G_lower)^-1``; the damping and stiffness blocks are differentiated with respect to the
+    speed parameter ``s`` (exact, by AD); linearity in ``s`` and ``g`` is checked numerically.
+    """
+    import casadi as ca
+    import numpy as np
+
+    k = F.shape[0] // 2
+    if F.shape[0] != 2 * k or G.shape[1] != k:
+        raise ModelError(f"model {model.name!r}: a second-order split needs states [q, qd] and one input per "
+                         f"coordinate, got {F.shape[0]} states and {G.shape[1]} inputs")
+    s, g = sig.base[spec["speed"]], sig.base[spec["gravity"]]
+    Mm = ca.inv(G[k:, :])
+    Kv = -Mm @ F[k:, :k]
+    Cv = -Mm @ F[k:, k:]
+    C1 = ca.reshape(ca.jacobian(ca.vec(Cv), s), k, k)
+    K0 = ca.substitute(Kv, s, 0) / g
+    K2 = 0.5 * ca.reshape(ca.jacobian(ca.jacobian(ca.vec(Kv), s), s), k, k)
+    f = ca.Function("chk", [sig.p], [Cv, Kv, C1, K0, K2])
+    names = [p.name for p in model.parameters]
+    pv = np.array([model.defaults[x] for x in model.param_symbols])
+    for fac in (1.0, 1.7):
+        pt = pv.copy()
+        pt[names.index(str(spec["speed"]))] *= fac
+        Cvv, Kvv, C1v, K0v, K2v = (np.asarray(v) for v in f(pt))
+        sv, gv = pt[names.index(str(spec["speed"]))], pt[names.index(str(spec["gravity"]))]
+        if not (np.allclose(Cvv, sv * C1v, rtol=1e-9, atol=1e-9) and
+                np.allclose(Kvv, gv * K0v + sv**2 * K2v, rtol=1e-9, atol=1e-9)):
+            raise ModelError(f"model {model.name!r}: the linear model is not of the form s C1 qd + (g K0 + s^2 K2) q "
+                             f"in the speed {spec['speed']} and gravity {spec['gravity']}")
+    return {"name": spec["name"], "M": Mm, "C1": C1, "K0": K0, "K2": K2}

@@ -6,15 +6,20 @@ actuators, outputs and an optional nominal trajectory. The derivation methods in
 ``derive/methods`` all read the same description; nothing model-specific lives outside the
 model file.
 
-The Newton-Euler route (the one we write ourselves) supports planar systems: every body
-moves in the plane normal to the inertial z axis, and joints are revolute about z.
-Lagrange and Kane have no such restriction.
+Three-dimensional mechanisms use the same description: bodies with a full inertia dyadic,
+one uniform gravity field (:meth:`Model.gravity`), holonomic constraints as position
+equations with named dependent coordinates (:meth:`Model.holonomic`), revolute joints with
+an axis, and thin wheels that roll without slip (:meth:`Model.rolling_disc`). No-slip rows
+always use the velocity of the body's *material* point (``v_G + omega x r``); a model that
+means a geometric point says so (``no_slip(..., geometric=True)``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import sympy as sp
 from sympy.physics.mechanics import Point, ReferenceFrame, RigidBody, dynamicsymbols, inertia
 from sympy.core.function import AppliedUndef
@@ -60,28 +65,77 @@ class Body:
 
 @dataclass
 class Joint:
-    """A planar revolute joint about z: ``child`` is pinned to ``parent`` (a body or ``"ground"``) at ``point``.
+    """A revolute joint: ``child`` is pinned to ``parent`` (a body or ``"ground"``) at ``point``.
 
-    Only Newton-Euler needs joints (their reaction forces are unknowns there); the
-    coordinates already encode them for Lagrange and Kane.
+    Without ``axis`` it is a planar pin about the inertial z axis (two in-plane reaction
+    components); with ``axis`` (a vector fixed in both bodies) it is a spatial revolute joint
+    transmitting a force (3 components) and a moment normal to the axis (2 components).
+    Only Newton-Euler needs joints (their reactions are unknowns there); the coordinates
+    already encode them for Lagrange and Kane.
     """
 
     name: str
     parent: str
     child: str
     point: Point
+    axis: Vector | None = None
 
 
 @dataclass
 class NoSlip:
-    """Nonholonomic constraint ``direction . v_point = 0``; the reaction ``lam * direction``
-    acts on ``body`` at ``point``. With this row scaling the Lagrange multiplier equals the
-    reaction force in newtons."""
+    """Nonholonomic constraint ``direction . v = 0`` with ``v`` the velocity of the material
+    point of ``body`` at ``point`` (``v_G + omega x (point - G)``; the time derivative of the
+    point's position when ``geometric``). The reaction ``lam * direction`` acts on ``body`` at
+    ``point``; with this row scaling the Lagrange multiplier equals the reaction force in newtons."""
 
     name: str
     point: Point
     direction: Vector
     body: str
+    geometric: bool = False
+
+
+@dataclass
+class Holonomic:
+    """Configuration constraint ``expr(q) = 0``; ``dependent`` is the coordinate it fixes.
+
+    Its velocity row is the gradient of ``expr``; its acceleration row is derived. When the
+    constraint stands for a contact, ``reaction`` = (point, direction, body) is the force it
+    exerts (Newton-Euler needs it; the gradient row must equal ``direction . v_material``,
+    which the cross-check proves).
+    """
+
+    name: str
+    expr: sp.Expr
+    dependent: object
+    reaction: tuple | None = None
+
+
+@dataclass
+class Support:
+    """A contact the coordinates already enforce (a wheel placed on the ground by construction).
+
+    Lagrange and Kane need nothing; Newton-Euler gets the reaction ``R * direction`` on ``body``
+    at ``point`` as an unknown.
+    """
+
+    name: str
+    point: Point
+    direction: Vector
+    body: str
+
+
+@dataclass
+class RollingDisc:
+    """A thin wheel of ``radius`` with ``axis`` fixed in ``body``, rolling without slip on the ground."""
+
+    name: str
+    body: str
+    centre: Point
+    axis: Vector
+    radius: sp.Expr
+    contact: Point
+    normal: Vector
 
 
 @dataclass
@@ -150,6 +204,9 @@ class Linearization:
     nominal: dict
     nominal_inputs: dict | None = None
     outputs: dict = field(default_factory=dict)  # name -> list of output names
+    # second-order split M qdd + s C1 qd + (g K0 + s^2 K2) q = u of the linear model:
+    # {"name": function name, "speed": parameter s, "gravity": parameter g}
+    second_order: dict | None = None
 
 
 @dataclass
@@ -174,6 +231,11 @@ class Model:
         self.bodies: list[Body] = []
         self.joints: list[Joint] = []
         self.constraints: list[NoSlip] = []
+        self.holonomic_constraints: list[Holonomic] = []
+        self.supports: list[Support] = []
+        self.discs: list[RollingDisc] = []
+        self.gravity_field: Vector | None = None
+        self.crosscheck_spread: float = math.pi  # coordinates sampled in U(-spread, spread)
         self.loads: list = []
         self.inputs: list[sp.Symbol] = []
         self.motors: list[DCMotor] = []
@@ -213,18 +275,91 @@ class Model:
         self.inputs.extend(syms)
         return syms
 
-    def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, izz: sp.Expr,
-             ixx: sp.Expr = 0, iyy: sp.Expr = 0) -> Body:
-        """A rigid body with central inertia diag(ixx, iyy, izz) in its own frame."""
-        b = Body(name, masscenter, frame, sp.sympify(mass), inertia(frame, ixx, iyy, izz))
+    def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, izz: sp.Expr = 0,
+             ixx: sp.Expr = 0, iyy: sp.Expr = 0, inertia_dyadic=None) -> Body:
+        """A rigid body with central inertia diag(ixx, iyy, izz) in its own frame, or any
+        central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame)."""
+        if inertia_dyadic is not None and any(sp.sympify(v) != 0 for v in (izz, ixx, iyy)):
+            raise ModelError(f"model {self.name!r}: body {name!r} gives both an inertia dyadic and diagonal "
+                             "moments; give one of them")
+        dyadic = inertia_dyadic if inertia_dyadic is not None else inertia(frame, ixx, iyy, izz)
+        b = Body(name, masscenter, frame, sp.sympify(mass), dyadic)
         self.bodies.append(b)
         return b
 
-    def joint(self, name: str, parent: str, child: str, point: Point) -> None:
-        self.joints.append(Joint(name, parent, child, point))
+    def joint(self, name: str, parent: str, child: str, point: Point, axis: Vector | None = None) -> None:
+        """A revolute joint (planar pin about z without ``axis``); used by Newton-Euler."""
+        self.joints.append(Joint(name, parent, child, point, axis))
 
-    def no_slip(self, name: str, point: Point, direction: Vector, body: str) -> None:
-        self.constraints.append(NoSlip(name, point, direction, body))
+    def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
+        """No velocity of ``body``'s material point at ``point`` along ``direction``.
+
+        ``geometric=True`` constrains the time derivative of the point's position instead
+        (a point that is not a material point of the body, e.g. a moving contact point).
+        """
+        self.constraints.append(NoSlip(name, point, direction, body, geometric))
+
+    def gravity(self, acceleration: Vector) -> None:
+        """The uniform gravity field (acceleration vector, e.g. ``g * N.z`` with z down); once per model."""
+        if self.gravity_field is not None:
+            raise ModelError(f"model {self.name!r}: gravity declared twice ({self.gravity_field} and "
+                             f"{acceleration}); declare the field once")
+        self.gravity_field = acceleration
+
+    def holonomic(self, name: str, expr: sp.Expr, dependent, reaction: tuple | None = None) -> None:
+        """A configuration constraint ``expr(q) = 0`` fixing the coordinate ``dependent``.
+
+        The velocity and acceleration forms are derived. ``reaction`` = (point, direction,
+        body) names the force the constraint exerts, for Newton-Euler.
+        """
+        self.holonomic_constraints.append(Holonomic(name, sp.sympify(expr), dependent, reaction))
+
+    def support(self, name: str, point: Point, direction: Vector, body: str) -> None:
+        """A contact the coordinates enforce; Newton-Euler takes its reaction as an unknown."""
+        self.supports.append(Support(name, point, direction, body))
+
+    @staticmethod
+    def disc_contact_offset(axis: Vector, radius: sp.Expr, normal: Vector) -> Vector:
+        """Vector from a thin disc's centre to its contact with a plane whose normal ``normal``
+        points into the ground: ``radius`` along the part of ``normal`` normal to ``axis``."""
+        a = axis.normalize() if not _is_unit(axis) else axis
+        down = normal - normal.dot(a) * a
+        return radius * down / sp.sqrt(1 - normal.dot(a) ** 2)
+
+    def rolling_disc(self, name: str, body: str, centre: Point, axis: Vector, radius: sp.Expr,
+                     normal: Vector | None = None, dependent=None) -> RollingDisc:
+        """A thin wheel (body ``body``, centre ``centre``, ``axis`` fixed in the body) rolling
+        without slip on the ground plane through the origin with normal ``normal`` (an inertial
+        axis pointing into the ground; default: the inertial z axis).
+
+        Adds two no-slip rows at the wheel's material contact point (along the two inertial axes
+        in the ground plane) and the contact itself: a holonomic constraint "contact height = 0"
+        fixing ``dependent`` when the coordinates leave the height free, or a :class:`Support`
+        when they already place the wheel on the ground.
+        """
+        normal = self.frame.z if normal is None else normal
+        tangents = [e for e in (self.frame.x, self.frame.y, self.frame.z) if normal.dot(e) == 0]
+        if len(tangents) != 2:
+            raise ModelError(f"model {self.name!r}: rolling disc {name!r}: the ground normal {normal} must be an "
+                             "axis of the inertial frame")
+        contact = centre.locatenew(f"{name}_contact", self.disc_contact_offset(axis, radius, normal))
+        disc = RollingDisc(name, body, centre, axis, sp.sympify(radius), contact, normal)
+        self.discs.append(disc)
+        for k, t in zip("xy", tangents):
+            self.no_slip(f"{name}_{k}", contact, t, body)
+        height = contact.pos_from(self.origin).dot(normal)
+        if _vanishes(height):
+            if dependent is not None:
+                raise ModelError(f"model {self.name!r}: rolling disc {name!r} already touches the ground by its "
+                                 f"coordinates; it fixes no dependent coordinate (drop dependent={dependent})")
+            self.support(f"{name}_normal", contact, normal, body)
+        else:
+            if dependent is None:
+                raise ModelError(f"model {self.name!r}: rolling disc {name!r}: the coordinates leave its height "
+                                 "free, so its contact is a holonomic constraint; name the coordinate it fixes "
+                                 "(dependent=...)")
+            self.holonomic(f"{name}_height", height, dependent, reaction=(contact, normal, body))
+        return disc
 
     def force(self, point: Point, vector: Vector, body: str) -> None:
         self.loads.append(Force(point, vector, body))
@@ -250,6 +385,35 @@ class Model:
     @property
     def qdd(self) -> list:
         return [qi.diff(T, 2) for qi in self.q]
+
+    @property
+    def dependent_coordinates(self) -> list:
+        return [h.dependent for h in self.holonomic_constraints]
+
+    @property
+    def independent_coordinates(self) -> list:
+        dep = set(self.dependent_coordinates)
+        return [qi for qi in self.q if qi not in dep]
+
+    @property
+    def n_constraints(self) -> int:
+        """Velocity constraints: no-slip rows and the velocity forms of the holonomic constraints."""
+        return len(self.constraints) + len(self.holonomic_constraints)
+
+    @property
+    def is_spatial(self) -> bool:
+        """Uses a 3-D feature (gravity field, holonomic constraint, support, spatial joint, rolling disc)."""
+        return bool(self.gravity_field is not None or self.holonomic_constraints or self.supports or self.discs
+                    or any(j.axis is not None for j in self.joints))
+
+    def material_velocity(self, point: Point, body: str) -> Vector:
+        """Velocity of the material point of ``body`` at ``point``: v_G + omega x (point - G)."""
+        b = self.body_named(body)
+        return self.velocity(b.masscenter) + b.frame.ang_vel_in(self.frame).cross(point.pos_from(b.masscenter))
+
+    def constraint_velocity(self, c: NoSlip) -> sp.Expr:
+        v = self.velocity(c.point) if c.geometric else self.material_velocity(c.point, c.body)
+        return c.direction.dot(v)
 
     @property
     def dependent_speeds(self) -> list:
@@ -289,7 +453,7 @@ class Model:
         Holonomic constraints are declared in this velocity form too (a point that cannot move
         along a direction); the position-level constraint is then an initial condition.
         """
-        exprs = [c.direction.dot(self.velocity(c.point)) for c in self.constraints]
+        exprs = [self.constraint_velocity(c) for c in self.constraints]
         if not exprs:
             return sp.zeros(0, len(self.q))
         return sp.Matrix(exprs).jacobian(self.qd)
@@ -304,10 +468,10 @@ class Model:
             raise ModelError(f"{where}: no generalized coordinates declared")
         if not self.bodies:
             raise ModelError(f"{where}: no bodies declared")
-        n, m = len(self.q), len(self.constraints)
+        n, m = len(self.q), self.n_constraints
         if m >= n:
             raise ModelError(f"{where}: {m} constraints for {n} speeds leave no motion (need fewer constraints than speeds)")
-        if self.constraints and len(self.independent_speeds) != n - m:
+        if m and len(self.independent_speeds) != n - m:
             raise ModelError(f"{where}: {len(self.independent_speeds)} independent speeds declared, "
                              f"but {n} speeds and {m} constraints leave {n - m}")
         for p in self.parameters:
@@ -320,14 +484,55 @@ class Model:
         self._check_names()
         self._check_partition()
         self._check_symbols()
+        self._check_spatial()
+
+    def _check_spatial(self) -> None:
+        """Holonomic constraints, inertia dyadics and wheels that can be derived (see ``validate``)."""
+        where = f"model {self.name!r}"
+        dep = self.dependent_coordinates
+        for h in self.holonomic_constraints:
+            if h.dependent not in self.q:
+                raise ModelError(f"{where}: holonomic constraint {h.name!r} names {h.dependent} as its dependent "
+                                 f"coordinate, which is not one of {self.q}")
+            if dep.count(h.dependent) > 1:
+                raise ModelError(f"{where}: coordinate {h.dependent} is the dependent coordinate of two holonomic "
+                                 "constraints; each constraint fixes its own coordinate")
+            if self.qd[self.q.index(h.dependent)] in self.independent_speeds:
+                raise ModelError(f"{where}: holonomic constraint {h.name!r} fixes {h.dependent}, so its rate "
+                                 "cannot be an independent speed")
+            if h.expr.atoms(sp.Derivative) or T in h.expr.xreplace({qi: sp.Dummy() for qi in self.q}).free_symbols:
+                raise ModelError(f"{where}: holonomic constraint {h.name!r} must be a position equation f(q) = 0 "
+                                 "(no speeds, no explicit time)")
+        for b in self.bodies:
+            try:
+                I = np.array(b.inertia.to_matrix(b.frame).subs(self.defaults).evalf(), dtype=float)
+            except (TypeError, ValueError):
+                continue  # the inertia depends on the coordinates; the mass-matrix check catches trouble
+            eig = sorted(np.linalg.eigvalsh((I + I.T) / 2))
+            if eig and eig[0] < 0:
+                raise ModelError(f"{where}: the inertia of body {b.name!r} is not positive semi-definite at the "
+                                 f"default parameters (principal moments {', '.join(f'{e:.4g}' for e in eig)}); "
+                                 "check the products of inertia and their sign convention (tensor entries)")
+            if len(eig) == 3 and eig[2] > eig[0] + eig[1] + 1e-12 * max(1.0, eig[2]):
+                raise ModelError(f"{where}: the inertia of body {b.name!r} violates the triangle inequality at the "
+                                 f"defaults (principal moments {', '.join(f'{e:.4g}' for e in eig)}): no mass "
+                                 "distribution has it")
+        for disc in self.discs:
+            frame = self.body_named(disc.body).frame
+            drift = disc.axis.dt(frame).to_matrix(frame)
+            if not all(_vanishes(e) for e in drift):
+                raise ModelError(f"{where}: rolling disc {disc.name!r}: the axis {disc.axis} is not fixed in body "
+                                 f"{disc.body!r} (its frame {frame}); give the axis as a vector of the wheel's "
+                                 "frame or of a frame it spins about")
 
     def _check_names(self) -> None:
         """Parameter, input and voltage names must not collide with the symbols the methods create."""
         where = f"model {self.name!r}"
         coords = [str(c.func) for c in self.q]
         derived = set(coords) | {f"{c}_d" for c in coords} | {f"{c}_dd" for c in coords}
-        derived |= {f"lam{i + 1}" for i in range(len(self.constraints))}
-        derived |= {f"{j.name}_R{a}" for j in self.joints for a in "xy"}
+        derived |= {f"lam{i + 1}" for i in range(self.n_constraints)}
+        derived |= {f"{j.name}_{a}" for j in self.joints for a in ("Rx", "Ry", "Rz", "M1", "M2")}
+        derived |= {s.name for s in self.supports}
         names = [p.name for p in self.parameters] + [str(u) for u in self.inputs] + [str(m.voltage) for m in self.motors]
         for nm in names:
             if nm in derived:
@@ -343,7 +548,8 @@ class Model:
                 raise ModelError(f"{where}: joint {j.name!r} refers to parent {j.parent!r}; bodies: "
                                  f"{', '.join(sorted(parents))}")
         for what, body in [("load", ld.body) for ld in self.loads] + [("constraint", c.body) for c in self.constraints] \
-                + [("joint", j.child) for j in self.joints]:
+                + [("joint", j.child) for j in self.joints] + [("support", s.body) for s in self.supports] \
+                + [("rolling disc", dk.body) for dk in self.discs]:
             if body not in bodies:
                 raise ModelError(f"{where}: a {what} refers to body {body!r}; bodies: {', '.join(sorted(bodies))}")
         bad = [v for v in self.independent_speeds if v not in self.qd]
@@ -376,7 +582,36 @@ class Model:
         for ld in self.loads:
             check(ld.vector.to_matrix(self.frame), f"a load on body {ld.body!r}")
         for c in self.constraints:
-            check(c.direction.dot(self.velocity(c.point)), f"constraint {c.name!r}")
+            check(self.constraint_velocity(c), f"constraint {c.name!r}")
+        for h in self.holonomic_constraints:
+            check(h.expr, f"holonomic constraint {h.name!r}")
+        if self.gravity_field is not None:
+            check(self.gravity_field.to_matrix(self.frame), "the gravity field")
         for name, e in self.outputs.items():
             check(e, f"output {name!r}")
 
+
+
+def _is_unit(v: Vector) -> bool:
+    return sp.simplify(v.magnitude() - 1) == 0
+
+
+def _vanishes(expr) -> bool:
+    """True when ``expr`` is zero: structurally, or numerically at a few random arguments."""
+    expr = sp.sympify(expr)
+    if expr == 0:
+        return True
+    dyn = sorted(expr.atoms(AppliedUndef), key=str)
+    ders = sorted(expr.atoms(sp.Derivative), key=str)
+    plain = {d: sp.Symbol(f"_d{i}") for i, d in enumerate(ders)}
+    plain.update({f: sp.Symbol(f"_q{i}") for i, f in enumerate(dyn)})
+    e = expr.xreplace(plain)
+    syms = sorted(e.free_symbols, key=str)
+    import random
+
+    rnd = random.Random(7)
+    for _ in range(3):
+        val = complex(e.xreplace({s: sp.Float(rnd.uniform(0.3, 1.7)) for s in syms}).evalf())
+        if abs(val) > 1e-12:
+            return False
+    return True

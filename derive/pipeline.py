@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import importlib
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .crosscheck import PairResult, crosscheck
 from .equations import MODES, Equations, has_mode
-from .linearize import LinearModel, linearize
+from .linearize import LinearModel, linearize, linearize_sx
 from .methods import kane, lagrange, newton_euler
 from .model import Model, ModelError
+from . import spatial
 
 METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
 MODELS_DIR = Path(__file__).parent / "models"
@@ -23,6 +25,8 @@ class Derivation:
     residuals: list[PairResult]
     linear: dict = field(default_factory=dict)  # mode -> LinearModel
     skipped: dict = field(default_factory=dict)  # method -> why it does not apply
+    signals: object = None  # spatial.Signals on the CasADi route (the equations are SX in these)
+    timings: dict = field(default_factory=dict)  # stage -> seconds (never written into the manifest)
 
     def lagrange(self, mode: str) -> Equations:
         return self.equations[("lagrange", mode)]
@@ -42,49 +46,75 @@ def load_model(name: str) -> Model:
     return model
 
 
+def casadi_route(model: Model) -> bool:
+    """Spatial models (and planar ones whose bodies leave the plane) go through CasADi SX.
+
+    The SymPy route keeps closed-form unsolved systems, symbolic linear models and the symbolic
+    Kane~Lagrange proof, which are cheap for small planar models; 3-D expressions swell there.
+    """
+    if model.is_spatial:
+        return True
+    try:
+        newton_euler._require_planar(model)
+    except newton_euler.NotApplicable:
+        return True
+    return False
+
+
 def derive(model: Model, samples: int = 24) -> Derivation:
     """Three methods per input mode, cross-checked; linear models where a nominal is declared."""
     model.validate()
-    equations: dict[tuple[str, str], Equations] = {}
-    skipped: dict[str, str] = {}
-    for mode in MODES:
-        if not has_mode(model, mode):
-            continue
+    timings: dict[str, float] = {}
+    modes = [mode for mode in MODES if has_mode(model, mode)]
+    if casadi_route(model):
+        equations, skipped, signals = spatial.derive_all(model, modes, timings)
+    else:
+        (equations, skipped), signals = _derive_sympy(model, modes, timings), None
+    if len({meth for meth, _ in equations}) < 2:
+        raise ModelError(f"model {model.name!r}: fewer than two derivation methods apply, nothing to cross-check "
+                         f"({'; '.join(skipped.values())})")
+    d = Derivation(model, equations, [], skipped=skipped, signals=signals, timings=timings)
+    t0 = time.perf_counter()
+    _check_mass_matrix(model, d)
+    d.residuals = crosscheck(model, equations, samples=samples, signals=signals)
+    timings["cross-check"] = time.perf_counter() - t0
+    if model.linearization is not None:
+        t0 = time.perf_counter()
+        for mode in MODES:
+            if ("lagrange", mode) in equations:
+                lin = linearize_sx if signals is not None else linearize
+                d.linear[mode] = lin(model, equations[("lagrange", mode)], *([signals] if signals else []))
+        timings["linearization"] = time.perf_counter() - t0
+    return d
+
+
+def _derive_sympy(model: Model, modes: list[str], timings: dict) -> tuple[dict, dict]:
+    equations: dict = {}
+    skipped: dict = {}
+    for mode in modes:
         for name, method in METHODS.items():
             if name in skipped:
                 continue
+            t0 = time.perf_counter()
             try:
                 equations[(name, mode)] = method.derive(model, mode)
             except newton_euler.NotApplicable as exc:
                 skipped[name] = str(exc)
-    if len({meth for meth, _ in equations}) < 2:
-        raise ModelError(f"model {model.name!r}: fewer than two derivation methods apply, nothing to cross-check "
-                         f"({'; '.join(skipped.values())})")
-    d = Derivation(model, equations, [], skipped=skipped)
-    _check_mass_matrix(model, d)
-    d.residuals = crosscheck(model, equations, samples=samples)
-    if model.linearization is not None:
-        for mode in MODES:
-            if ("lagrange", mode) in equations:
-                d.linear[mode] = linearize(model, equations[("lagrange", mode)])
-    return d
+            timings[f"{name} ({mode})"] = time.perf_counter() - t0
+    return equations, skipped
 
 
 def _check_mass_matrix(model: Model, d: Derivation) -> None:
     """The emitted mass matrix must be the one of the equations, and regular at the defaults."""
     import numpy as np
-    import sympy as sp
 
-    from .equations import Symbols, sample_states
+    from .equations import sample_states
 
-    sym = Symbols.of(model)
     lag = d.lagrange("torque")
-    M = lag.pieces["M"]
-    f = sp.lambdify([sym.q, model.param_symbols], M, "numpy")
-    f_eff = sp.lambdify([sym.q, sym.qd, model.param_symbols], lag.pieces["M_eff"], "numpy")
+    f, f_eff = _mass_functions(model, lag, d.signals)
     rng = np.random.default_rng(1)
-    for s in sample_states(model, rng, 3):
-        pv = [model.defaults[p] for p in model.param_symbols]
+    pv = [model.defaults[p] for p in model.param_symbols]
+    for s in sample_states(model, rng, 3, signals=d.signals):
         Mv = np.asarray(f(s["q"], pv), dtype=float)
         if not np.allclose(np.asarray(f_eff(s["q"], s["qd"], pv), dtype=float), Mv, rtol=1e-12, atol=1e-12):
             # mass_matrix (Hessian of T) would not be the matrix of the equations of motion
@@ -93,6 +123,23 @@ def _check_mass_matrix(model: Model, d: Derivation) -> None:
         if np.linalg.cond(Mv) > 1e12:
             raise ModelError(f"model {model.name!r}: the mass matrix is singular (condition {np.linalg.cond(Mv):.1e}) "
                              "at the default parameters; does every coordinate carry inertia?")
+
+
+def _mass_functions(model: Model, lag: Equations, signals):
+    """M(q, p) and the equations' own matrix M_eff(q, qd, p) as numeric callables."""
+    if signals is not None:
+        import casadi as ca
+
+        fm = ca.Function("M", [signals.q, signals.p], [lag.sx["M"]])
+        fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p], [ca.substitute(lag.sx["M_eff"], signals.qdd, 0 * signals.qdd)])
+        return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
+    import sympy as sp
+
+    from .equations import Symbols
+
+    sym = Symbols.of(model)
+    return (sp.lambdify([sym.q, model.param_symbols], lag.pieces["M"], "numpy"),
+            sp.lambdify([sym.q, sym.qd, model.param_symbols], lag.pieces["M_eff"], "numpy"))
 
 
 __all__ = ["Derivation", "derive", "load_model", "available_models", "LinearModel"]

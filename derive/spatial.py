@@ -1,0 +1,415 @@
+"""The three methods for spatial (3-D) models: kinematics in SymPy, everything else in CasADi SX.
+
+SymPy is good at kinematics and bad at large expressions, so it only builds the small pieces:
+each frame's rotation relative to its parent, each point's offset, each relative angular
+velocity. These go to CasADi SX at once (through the CSE converter); frames are composed,
+velocities and accelerations differentiated (``jacobian``/``jtimes``: exact algorithmic
+derivatives) and the equations assembled there. Nothing is ever expanded or simplified.
+
+Per body, with ``J`` the Jacobians with respect to the speeds (the partial velocities):
+
+* Lagrange: ``T = sum 1/2 m vG.vG + 1/2 w.I w``; ``M = d2T/dqd2``, ``Mdot qd``, ``G = dT/dq``,
+  generalized forces ``Q = sum J^T F`` (gravity included), multipliers on the constraint rows.
+* Kane: generalized active and inertia forces ``Fr + Fr* = sum J_G^T (F - m aG) + J_w^T (M - I alpha
+  - w x I w)`` for all speeds, projected on the independent ones with the nonholonomic partial
+  velocities ``S = [I; -A_d^-1 A_i]``, closed by the constraint accelerations.
+* Newton-Euler: ``F = m aG`` and ``M_G = I alpha + w x I w`` per body with the reactions as
+  unknowns: one per constraint (along its direction, at its material point), five per spatial
+  revolute joint (force and the moment normal to the axis), one per support. Planar models get
+  the three in-plane rows per body and two reactions per pin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import sympy as sp
+from sympy.physics.mechanics import ReferenceFrame
+from sympy.physics.vector import Vector
+
+from .equations import Equations, Symbols, mode_inputs, mode_loads
+from .model import GROUND, T, Model, ModelError
+from .sym2casadi import SympyToCasADi
+
+
+class NotApplicable(ModelError):
+    """This method cannot derive the model; the others still can (the manifest records why)."""
+
+
+@dataclass
+class Signals:
+    """The CasADi symbols every derived and emitted function draws its inputs from."""
+
+    q: ca.SX
+    qd: ca.SX
+    qdd: ca.SX
+    p: ca.SX
+    u: dict  # mode -> SX
+    base: dict  # plain SymPy symbol -> SX entry (q, qd, p)
+    inputs: dict = field(default_factory=dict)  # mode -> list of SymPy input symbols
+    A: ca.SX | None = None  # constraint rows, Adot qd and holonomic residuals (set by derive_all)
+    Adot_qd: ca.SX | None = None
+    holonomic: ca.SX | None = None
+
+    @classmethod
+    def of(cls, model: Model, modes: list[str]) -> "Signals":
+        n = len(model.q)
+        q, qd, qdd = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("qdd", n)
+        p = ca.SX.sym("p", len(model.parameters))
+        inputs = {mode: mode_inputs(model, mode) for mode in modes}
+        u = {mode: ca.SX.sym("u", len(ins)) for mode, ins in inputs.items()}
+        sym = Symbols.of(model)
+        base = {s: q[i] for i, s in enumerate(sym.q)}
+        base.update({s: qd[i] for i, s in enumerate(sym.qd)})
+        base.update({s: p[i] for i, s in enumerate(model.param_symbols)})
+        return cls(q, qd, qdd, p, u, base, inputs)
+
+    def converter(self, d_or_mode, mode: str | None = None) -> SympyToCasADi:
+        """Converter for plain-symbol expressions of a mode (``converter(d, mode)`` also accepted)."""
+        mode = d_or_mode if mode is None else mode
+        mapping = dict(self.base)
+        mapping.update({s: self.u[mode][i] for i, s in enumerate(self.inputs[mode])})
+        return SympyToCasADi(mapping)
+
+
+class Lowering:
+    """SymPy vectors and scalars of a model as SX, in inertial components."""
+
+    def __init__(self, model: Model, sig: Signals, mode: str) -> None:
+        self.model, self.sig, self.mode = model, sig, mode
+        self.sym = Symbols.of(model)
+        n = len(model.q)
+        self.plain = {model.q[i].diff(T, 2): self.sym.qdd[i] for i in range(n)}
+        self.plain.update({model.q[i].diff(T): self.sym.qd[i] for i in range(n)})
+        self.plain.update({model.q[i]: self.sym.q[i] for i in range(n)})
+        conv = sig.converter(mode)
+        conv.mapping.update({s: sig.qdd[i] for i, s in enumerate(self.sym.qdd)})
+        self.conv = conv
+        self._rot: dict = {model.frame: ca.SX.eye(3)}
+
+    def scalars(self, exprs: list) -> ca.SX:
+        if not exprs:
+            return ca.SX(0, 1)
+        mat = sp.Matrix([sp.sympify(e).xreplace(self.plain) for e in exprs])
+        return self.conv.matrices([mat])[0]
+
+    def rotation(self, frame: ReferenceFrame) -> ca.SX:
+        """R with inertial components = R @ components in ``frame``, composed along the frame tree
+        from the elementary rotations between adjacent frames (SymPy never multiplies them)."""
+        if frame not in self._rot:
+            parent = frame._dict_list(self.model.frame, 0)[1]  # the adjacent frame towards N
+            # parent.dcm(frame) maps components in frame to components in parent
+            self._rot[frame] = self.rotation(parent) @ self._mat(parent.dcm(frame))
+        return self._rot[frame]
+
+    def _mat(self, m: sp.Matrix) -> ca.SX:
+        flat = self.scalars(list(m))
+        return ca.reshape(flat, m.cols, m.rows).T  # row-major flat -> matrix
+
+    def vector(self, vec: Vector) -> ca.SX:
+        """Inertial components of a SymPy vector: each frame's part rotated and summed."""
+        out = ca.SX.zeros(3, 1)
+        for comps, frame in vec.args:
+            out += self.rotation(frame) @ self.scalars(list(comps))
+        return out
+
+    def dyadic(self, dy, frame: ReferenceFrame) -> ca.SX:
+        """Inertial components of a dyadic given by its matrix in ``frame``."""
+        R = self.rotation(frame)
+        return R @ self._mat(dy.to_matrix(frame)) @ R.T
+
+
+@dataclass
+class BodyKin:
+    name: str
+    m: ca.SX
+    I: ca.SX  # central inertia, inertial components
+    rG: ca.SX
+    vG: ca.SX
+    aG: ca.SX
+    w: ca.SX
+    alpha: ca.SX
+    frame: ReferenceFrame
+
+    @property
+    def hdot(self) -> ca.SX:
+        return self.I @ self.alpha + ca.cross(self.w, self.I @ self.w)
+
+
+class Kinematics:
+    """Bodies, points, constraint rows and loads of a model in SX, for one input mode."""
+
+    def __init__(self, model: Model, sig: Signals, mode: str) -> None:
+        self.model, self.sig, self.mode = model, sig, mode
+        self.low = Lowering(model, sig, mode)
+        q, qd, qdd = sig.q, sig.qd, sig.qdd
+        self.bodies: dict[str, BodyKin] = {}
+        for b in model.bodies:
+            rG = self.position(b.masscenter)
+            vG = ca.jtimes(rG, q, qd)
+            aG = ca.jtimes(vG, q, qd) + ca.jtimes(vG, qd, qdd)
+            w = self.low.vector(b.frame.ang_vel_in(model.frame))
+            alpha = ca.jtimes(w, q, qd) + ca.jtimes(w, qd, qdd)
+            self.bodies[b.name] = BodyKin(b.name, self.low.scalars([b.mass]), self.low.dyadic(b.inertia, b.frame),
+                                          rG, vG, aG, w, alpha, b.frame)
+        self.gravity = self.low.vector(model.gravity_field) if model.gravity_field is not None else None
+        self.A, self.Adot_qd = self._constraints()
+        self.loads = [(body, None if kind == "torque" else self.position(point), self.low.vector(vec))
+                      for kind, point, vec, body in mode_loads(model, mode)]
+
+    def position(self, point) -> ca.SX:
+        return self.low.vector(point.pos_from(self.model.origin))
+
+    def material_velocity(self, rP: ca.SX, body: str) -> ca.SX:
+        bk = self.bodies[body]
+        return bk.vG + ca.cross(bk.w, rP - bk.rG)
+
+    def _constraints(self) -> tuple[ca.SX, ca.SX]:
+        """A(q) (no-slip rows, then holonomic gradients) and Adot qd = d/dt(A) qd by jtimes."""
+        md, q, qd = self.model, self.sig.q, self.sig.qd
+        rows = []
+        for c in md.constraints:
+            rP = self.position(c.point)
+            v = ca.jtimes(rP, q, qd) if c.geometric else self.material_velocity(rP, c.body)
+            rows.append(ca.dot(self.low.vector(c.direction), v))
+        n = len(md.q)
+        if md.holonomic_constraints:
+            f = self.holonomic()
+            rows += [ca.jtimes(f[i], q, qd) for i in range(f.shape[0])]
+        if not rows:
+            return ca.SX(0, n), ca.SX(0, 1)
+        vel = ca.vertcat(*rows)
+        A = ca.jacobian(vel, qd)
+        Aqd = A @ qd
+        return A, ca.jtimes(Aqd, q, qd)
+
+    def holonomic(self) -> ca.SX:
+        return self.low.scalars([h.expr for h in self.model.holonomic_constraints])
+
+    # ---- generalized quantities -----------------------------------------------------
+    def point_jacobian(self, rP: ca.SX, body: str) -> ca.SX:
+        return ca.jacobian(self.material_velocity(rP, body), self.sig.qd)
+
+    def generalized_loads(self) -> ca.SX:
+        """Q = sum J_P^T F + J_w^T M over the loads, plus gravity on every mass centre."""
+        qd = self.sig.qd
+        Q = ca.SX.zeros(qd.shape[0], 1)
+        for body, rP, vec in self.loads:
+            if rP is None:
+                Q += ca.jacobian(self.bodies[body].w, qd).T @ vec
+            else:
+                Q += self.point_jacobian(rP, body).T @ vec
+        if self.gravity is not None:
+            for bk in self.bodies.values():
+                Q += ca.jacobian(bk.vG, qd).T @ (bk.m * self.gravity)
+        return Q
+
+    def kinetic_energy(self) -> ca.SX:
+        return sum((0.5 * bk.m * ca.dot(bk.vG, bk.vG) + 0.5 * ca.dot(bk.w, bk.I @ bk.w)
+                    for bk in self.bodies.values()), ca.SX(0))
+
+    def potential_energy(self) -> ca.SX:
+        if self.gravity is None:
+            return ca.SX(0)
+        return sum((-bk.m * ca.dot(self.gravity, bk.rG) for bk in self.bodies.values()), ca.SX(0))
+
+
+def independent_indices(model: Model) -> tuple[list[int], list[int]]:
+    n = len(model.q)
+    ind = [model.qd.index(v) for v in model.independent_speeds] if model.n_constraints else list(range(n))
+    return ind, [i for i in range(n) if i not in ind]
+
+
+def projection(A: ca.SX, ind: list[int], dep: list[int]) -> ca.SX:
+    """S with qd = S nu: identity rows for the independent speeds, -A_d^-1 A_i for the dependent ones."""
+    n, p = A.shape[1], len(ind)
+    S = ca.SX.zeros(n, p)
+    for j, i in enumerate(ind):
+        S[i, j] = 1
+    if dep:
+        Sd = -ca.solve(A[:, dep], A[:, ind])
+        for r, i in enumerate(dep):
+            S[i, :] = Sd[r, :]
+    return S
+
+
+def _split(rows: ca.SX, unknowns: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """rows(z) = K z + rows(0) (affine in z): K and rhs = -rows(0)."""
+    K = ca.jacobian(rows, unknowns)
+    if ca.depends_on(K, unknowns):
+        raise ModelError("equations are not linear in the accelerations and reactions")
+    return K, -ca.substitute(rows, unknowns, ca.DM.zeros(unknowns.shape))
+
+
+# ---- the three methods --------------------------------------------------------------------
+def lagrange(kin: Kinematics) -> Equations:
+    md, sig = kin.model, kin.sig
+    q, qd, qdd, u = sig.q, sig.qd, sig.qdd, sig.u[kin.mode]
+    n, m = len(md.q), kin.A.shape[0]
+    Tk = kin.kinetic_energy()
+    M, grad_qd = ca.hessian(Tk, qd)
+    G = ca.gradient(Tk, q)
+    Mdot_qd = ca.jtimes(grad_qd, q, qd)
+    Q = kin.generalized_loads()
+    D = ca.jacobian(Q, u)
+    if ca.depends_on(D, u):
+        raise ModelError(f"model {md.name!r}: the generalized forces are not affine in the inputs; "
+                         "the input matrix D(q) would depend on u")
+    M_eff = M - ca.jacobian(Q, qdd)  # reflected motor inertia (motor mode) lands in the matrix
+    Q0 = ca.substitute(Q, ca.vertcat(u, qdd), ca.DM.zeros(u.shape[0] + n, 1))
+    K = ca.blockcat([[M_eff, -kin.A.T], [kin.A, ca.SX.zeros(m, m)]]) if m else M_eff
+    rhs = ca.vertcat(Q0 + D @ u + G - Mdot_qd, -kin.Adot_qd) if m else Q0 + D @ u + G - Mdot_qd
+    pieces = {"T": Tk, "V": kin.potential_energy(), "M": M, "M_eff": M_eff, "G": G, "Mdot_qd": Mdot_qd,
+              "Q0": Q0, "D": D, "A": kin.A, "Adot_qd": kin.Adot_qd}
+    if md.holonomic_constraints:
+        pieces["f"] = kin.holonomic()
+    return Equations("lagrange", kin.mode, n, m, None, None, sig.inputs[kin.mode], pieces={},
+                     sx={"matrix": K, "rhs": rhs, **pieces})
+
+
+def kane(kin: Kinematics) -> Equations:
+    md, sig = kin.model, kin.sig
+    qd, qdd = sig.qd, sig.qdd
+    n, m = len(md.q), kin.A.shape[0]
+    Fr = kin.generalized_loads()
+    Frs = ca.SX.zeros(n, 1)
+    for bk in kin.bodies.values():
+        Frs -= ca.jacobian(bk.vG, qd).T @ (bk.m * bk.aG) + ca.jacobian(bk.w, qd).T @ bk.hdot
+    ind, dep = independent_indices(md)
+    S = projection(kin.A, ind, dep)
+    rows = S.T @ (Fr + Frs)
+    if m:
+        rows = ca.vertcat(rows, kin.A @ qdd + kin.Adot_qd)
+    K, rhs = _split(-rows, qdd)
+    return Equations("kane", kin.mode, n, m, None, None, sig.inputs[kin.mode],
+                     pieces={"independent": ind, "dependent": dep, "reduced_rows": n - m},
+                     sx={"matrix": K, "rhs": rhs})
+
+
+def _is_planar(md: Model, kin: Kinematics, rng: np.random.Generator) -> bool:
+    """Every body turns about z only and moves in the xy plane (checked at random states)."""
+    sig = kin.sig
+    off = ca.vertcat(*[ca.vertcat(bk.w[0], bk.w[1], bk.vG[2]) for bk in kin.bodies.values()])
+    f = ca.Function("off_plane", [sig.q, sig.qd, sig.p], [off])
+    pv = np.array([p.default for p in md.parameters]) * rng.uniform(0.6, 1.4, len(md.parameters))
+    for _ in range(3):
+        val = np.asarray(f(rng.uniform(-3, 3, len(md.q)), rng.normal(size=len(md.q)), pv))
+        if np.max(np.abs(val), initial=0.0) > 1e-12:
+            return False
+    return True
+
+
+def newton_euler(kin: Kinematics) -> Equations:
+    """Newton-Euler with the reactions as unknowns (see the module docstring)."""
+    md, sig = kin.model, kin.sig
+    qdd = sig.qdd
+    n, m = len(md.q), kin.A.shape[0]
+    planar = not md.is_spatial and _is_planar(md, kin, np.random.default_rng(3))
+    lam = ca.SX.sym("lam", m)
+    loads = [(body, rP, vec) for body, rP, vec in kin.loads]
+    k = 0
+    for c in md.constraints:
+        loads.append((c.body, kin.position(c.point), lam[k] * kin.low.vector(c.direction)))
+        k += 1
+    for h in md.holonomic_constraints:
+        if h.reaction is None:
+            raise NotApplicable(f"model {md.name!r}: holonomic constraint {h.name!r} declares no reaction "
+                                "(point, direction, body), so Newton-Euler cannot place its force")
+        point, direction, body = h.reaction
+        loads.append((body, kin.position(point), lam[k] * kin.low.vector(direction)))
+        k += 1
+    extra = []
+    for j in md.joints:
+        rJ = kin.position(j.point)
+        if planar:
+            R = ca.SX.sym(f"{j.name}_R", 2)
+            force, moment = ca.vertcat(R, 0), None
+            extra.append(R)
+        else:
+            if j.axis is None:
+                raise NotApplicable(f"model {md.name!r}: joint {j.name!r} has no axis; a spatial model needs "
+                                    "revolute joints with an axis")
+            R, Mj = ca.SX.sym(f"{j.name}_R", 3), ca.SX.sym(f"{j.name}_M", 2)
+            e1, e2 = _normal_pair(kin, j)
+            force, moment = R, Mj[0] * e1 + Mj[1] * e2
+            extra += [R, Mj]
+        loads.append((j.child, rJ, force))
+        loads.append((j.parent, rJ, -force))
+        if moment is not None:
+            loads += [(j.child, None, moment), (j.parent, None, -moment)]
+    for s in md.supports:
+        R = ca.SX.sym(s.name, 1)
+        loads.append((s.body, kin.position(s.point), R * kin.low.vector(s.direction)))
+        extra.append(R)
+    rows = []
+    for bk in kin.bodies.values():
+        F, Mo = ca.SX.zeros(3, 1), ca.SX.zeros(3, 1)
+        for body, rP, vec in loads:
+            if body != bk.name:
+                continue  # ground reactions take no equation
+            if rP is None:
+                Mo += vec
+            else:
+                F += vec
+                Mo += ca.cross(rP - bk.rG, vec)
+        if kin.gravity is not None:
+            F += bk.m * kin.gravity
+        fr, mr = F - bk.m * bk.aG, Mo - bk.hdot
+        rows += [fr[0], fr[1], mr[2]] if planar else [fr, mr]
+    if m:
+        rows.append(kin.A @ qdd + kin.Adot_qd)
+    rows = ca.vertcat(*rows)
+    z = ca.vertcat(qdd, lam, *extra)
+    if rows.shape[0] != z.shape[0]:
+        per = "3 per planar body" if planar else "6 per body"
+        raise NotApplicable(f"model {md.name!r}: Newton-Euler has {rows.shape[0]} equations ({per} + {m} "
+                            f"constraints) for {z.shape[0]} unknowns ({n} accelerations, {m} constraint reactions, "
+                            f"{z.shape[0] - n - m} joint and support reactions); declare the joints (with axes) "
+                            "and supports that hold each body")
+    K, rhs = _split(-rows, z)
+    return Equations("newton_euler", kin.mode, n, m, None, None, sig.inputs[kin.mode], sx={"matrix": K, "rhs": rhs})
+
+
+def _normal_pair(kin: Kinematics, j) -> tuple[ca.SX, ca.SX]:
+    """Two unit vectors normal to a joint axis (inertial components), fixed in the parent body."""
+    md = kin.model
+    frame = md.frame if j.parent == GROUND else md.body_named(j.parent).frame
+    a = sp.Matrix(j.axis.to_matrix(frame))
+    axis_dir = a / sp.sqrt(sum(x**2 for x in a))
+    pick = min(range(3), key=lambda i: abs(float(sp.sympify(axis_dir[i]).subs(md.defaults))))
+    e = sp.zeros(3, 1)
+    e[pick] = 1
+    e1 = axis_dir.cross(e)
+    e1 = e1 / sp.sqrt(sum(x**2 for x in e1))
+    e2 = axis_dir.cross(e1)
+    R = kin.low.rotation(frame)
+    return R @ kin.low.scalars(list(e1)), R @ kin.low.scalars(list(e2))
+
+
+METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
+
+
+def derive_all(model: Model, modes: list[str], timings: dict) -> tuple[dict, dict, Signals]:
+    """Every method in every mode; returns ({(method, mode): Equations}, skipped, signals)."""
+    import time
+
+    sig = Signals.of(model, modes)
+    equations, skipped = {}, {}
+    for mode in modes:
+        t0 = time.perf_counter()
+        kin = Kinematics(model, sig, mode)
+        if sig.A is None:
+            sig.A, sig.Adot_qd, sig.holonomic = kin.A, kin.Adot_qd, kin.holonomic()
+        timings[f"kinematics ({mode})"] = time.perf_counter() - t0
+        for name, method in METHODS.items():
+            if name in skipped:
+                continue
+            t0 = time.perf_counter()
+            try:
+                equations[(name, mode)] = method(kin)
+            except NotApplicable as exc:
+                skipped[name] = str(exc)
+            timings[f"{name} ({mode})"] = time.perf_counter() - t0
+    return equations, skipped, sig
