@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 
 import runtime  # noqa: E402
 
-DEFAULT = {"leonard": ["forward_dynamics"], "homer": ["forward_dynamics", "pd_control"]}
+DEFAULT = {"leonard": ["forward_dynamics"], "homer": ["forward_dynamics", "pd_control"], "whipple": ["forward_dynamics"]}
 
 
 def per_call(fn, number: int) -> float:
@@ -65,6 +65,8 @@ def sympy_route(model_name: str, fname: str):
         return None
     d = derive(load_model(model_name))
     e = d.lagrange("torque")
+    if e.sx is not None:  # derived on the CasADi route: there are no SymPy equations to lambdify
+        return None
     sym = Symbols.of(d.model)
     f = sp.lambdify([sym.q, sym.qd, e.inputs, d.model.param_symbols], [e.matrix, e.rhs], "numpy")
     n = e.n

@@ -99,8 +99,14 @@ def build_functions(d: Derivation) -> list[Emitted]:
         z = solve_kkt(K, r, n, m)
         um = sig.u[mode]
         what = "input torques/forces" if mode == "torque" else "motor voltages"
-        add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", z[:n])],
-            f"Constrained accelerations qdd from the KKT system, {what} u.")
+        kane = d.equations.get(("kane", mode))
+        if kane is not None and kane.sx is not None and "qdd" in kane.sx:
+            # Kane's reduced form (p x p solve) is the cheaper graph; the cross-check proves it equal to the KKT's
+            add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", kane.sx["qdd"])],
+                f"Constrained accelerations qdd from Kane's reduced equations, {what} u.")
+        else:
+            add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", z[:n])],
+                f"Constrained accelerations qdd from the KKT system, {what} u.")
         if m:
             add(f"multipliers{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("lam", z[n:n + m])],
                 f"Reaction forces of the {'' if md.holonomic_constraints else 'no-slip '}constraints along their "

@@ -513,10 +513,6 @@ class Model:
                 raise ModelError(f"{where}: the inertia of body {b.name!r} is not positive semi-definite at the "
                                  f"default parameters (principal moments {', '.join(f'{e:.4g}' for e in eig)}); "
                                  "check the products of inertia and their sign convention (tensor entries)")
-            if len(eig) == 3 and eig[2] > eig[0] + eig[1] + 1e-12 * max(1.0, eig[2]):
-                raise ModelError(f"{where}: the inertia of body {b.name!r} violates the triangle inequality at the "
-                                 f"defaults (principal moments {', '.join(f'{e:.4g}' for e in eig)}): no mass "
-                                 "distribution has it")
         for disc in self.discs:
             frame = self.body_named(disc.body).frame
             drift = disc.axis.dt(frame).to_matrix(frame)

@@ -222,6 +222,36 @@ def independent_indices(model: Model) -> tuple[list[int], list[int]]:
     return ind, [i for i in range(n) if i not in ind]
 
 
+def sparse_solve(A: ca.SX, B: ca.SX) -> ca.SX:
+    """Solve ``A X = B`` through A's block triangular form (Dulmage-Mendelsohn): one small dense
+    solve per diagonal block, back-substituted. Constraint matrices are sparse; a dense symbolic
+    QR of the whole matrix would cost several times the instructions."""
+    nb, rowperm, colperm, rowblock, colblock, _, _ = A.sparsity().btf()
+    if nb <= 1:
+        return ca.solve(A, B)
+    Ap, Bp = A[rowperm, colperm], B[rowperm, :]
+    rows = [slice(rowblock[k], rowblock[k + 1]) for k in range(nb)]
+    cols = [slice(colblock[k], colblock[k + 1]) for k in range(nb)]
+    below = any(Ap[rows[k], cols[j]].nnz() for k in range(nb) for j in range(k))
+    above = any(Ap[rows[k], cols[j]].nnz() for k in range(nb) for j in range(k + 1, nb))
+    if below and above:
+        return ca.solve(A, B)
+    order = range(nb) if below else reversed(range(nb))  # triangular either way: solve the free end first
+    X: list = [None] * nb
+    for k in order:
+        rhs = Bp[rows[k], :]
+        for j in range(nb):
+            if X[j] is not None and j != k:
+                rhs = rhs - Ap[rows[k], cols[j]] @ X[j]
+        blk = Ap[rows[k], cols[k]]
+        X[k] = rhs / blk if blk.shape == (1, 1) else ca.solve(blk, rhs)
+    Xp = ca.vertcat(*X)
+    out = ca.SX.zeros(Xp.shape)
+    for i, c in enumerate(colperm):
+        out[c, :] = Xp[i, :]
+    return out
+
+
 def projection(A: ca.SX, ind: list[int], dep: list[int]) -> ca.SX:
     """S with qd = S nu: identity rows for the independent speeds, -A_d^-1 A_i for the dependent ones."""
     n, p = A.shape[1], len(ind)
@@ -229,7 +259,7 @@ def projection(A: ca.SX, ind: list[int], dep: list[int]) -> ca.SX:
     for j, i in enumerate(ind):
         S[i, j] = 1
     if dep:
-        Sd = -ca.solve(A[:, dep], A[:, ind])
+        Sd = -sparse_solve(A[:, dep], A[:, ind])
         for r, i in enumerate(dep):
             S[i, :] = Sd[r, :]
     return S
@@ -285,7 +315,47 @@ def kane(kin: Kinematics) -> Equations:
     K, rhs = _split(-rows, qdd)
     return Equations("kane", kin.mode, n, m, None, None, sig.inputs[kin.mode],
                      pieces={"independent": ind, "dependent": dep, "reduced_rows": n - m},
-                     sx={"matrix": K, "rhs": rhs})
+                     sx={"matrix": K, "rhs": rhs, **_explicit(kin, S, ind, dep)})
+
+
+def _explicit(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[int]) -> dict:
+    """The explicit accelerations, unless a load depends on them (reflected motor inertia)."""
+    if any(ca.depends_on(vec, kin.sig.qdd) for _, _, vec in kin.loads):
+        return {}
+    return {"qdd": _reduced_accelerations(kin, S, ind, dep)}
+
+
+def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[int]) -> ca.SX:
+    """Explicit qdd by Kane's method with the nonholonomic partial velocities ``J S``.
+
+    ``qdd = S a + c`` with ``A c = -Adot qd`` (``c_ind = 0``); every body's accelerations are
+    ``J S a`` plus a known part, so only the p x p system ``(sum (JS)^T m (JS)) a = sum (JS)^T (F - ...)``
+    is formed and solved (never the n x n mass matrix).
+    """
+    sig = kin.sig
+    q, qd, qdd = sig.q, sig.qd, sig.qdd
+    n = qd.shape[0]
+    c = ca.SX.zeros(n, 1)
+    if dep:
+        cd = -sparse_solve(kin.A[:, dep], kin.Adot_qd)
+        for r, i in enumerate(dep):
+            c[i] = cd[r]
+    p = len(ind)
+    Mt, ft = ca.SX.zeros(p, p), ca.SX.zeros(p, 1)
+    for bk in kin.bodies.values():
+        JG, Jw = ca.jacobian(bk.vG, qd), ca.jacobian(bk.w, qd)
+        VG, Vw = JG @ S, Jw @ S
+        aG0 = JG @ c + ca.jtimes(bk.vG, q, qd)
+        al0 = Jw @ c + ca.jtimes(bk.w, q, qd)
+        Iw = bk.I @ Vw
+        Mt += bk.m * (VG.T @ VG) + Vw.T @ Iw
+        F = -bk.m * aG0 + (bk.m * kin.gravity if kin.gravity is not None else 0)
+        ft += VG.T @ F - Vw.T @ (bk.I @ al0 + ca.cross(bk.w, bk.I @ bk.w))
+    for body, rP, vec in kin.loads:
+        J = ca.jacobian(kin.bodies[body].w, qd) if rP is None else kin.point_jacobian(rP, body)
+        ft += (J @ S).T @ vec
+    D, Lt, perm = ca.ldl(Mt)  # Mt is symmetric positive definite
+    return S @ ca.ldl_solve(ft, D, Lt, perm) + c
 
 
 def _is_planar(md: Model, kin: Kinematics, rng: np.random.Generator) -> bool:

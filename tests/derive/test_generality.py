@@ -77,7 +77,7 @@ def test_inconsistent_nominal_is_refused():
         derive(md, samples=20)
 
 
-def test_non_planar_body_skips_newton_euler_and_says_why():
+def test_non_planar_body_without_joints_skips_newton_euler_and_says_why():
     md = Model("gimbal")
     a, b = md.coordinates("a b")
     N, O = md.inertial_frame("N")
@@ -88,7 +88,9 @@ def test_non_planar_body_skips_newton_euler_and_says_why():
     (tau,) = md.input("tau")
     md.torque(tau * B.x, "disc")
     d = derive(md, samples=20)
-    assert "newton_euler" in d.skipped and "leaves the plane" in d.skipped["newton_euler"]
+    # a body leaving the plane goes through the spatial route; with no joint declared to hold it,
+    # Newton-Euler lacks the reactions and says so
+    assert "newton_euler" in d.skipped and "declare the joints (with axes)" in d.skipped["newton_euler"]
     assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange"}
     assert max(r.residual for r in d.residuals) < 1e-10
 
