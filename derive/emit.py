@@ -25,7 +25,7 @@ from .sym2casadi import SympyToCasADi
 
 MANIFEST_VERSION = 1
 RESIDUAL_FLOOR = 1e-12
-SCALAR_OUTPUTS = {"T", "cond"}  # kinetic energy, condition number
+SCALAR_OUTPUTS = {"T", "V", "cond"}  # kinetic and potential energy, condition number
 DERIVE_DIR = Path(__file__).parent
 
 
@@ -73,8 +73,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc):
-        f = ca.Function(name, [v for _, v in ins], [v for _, v in outs], [k for k, _ in ins], [k for k, _ in outs],
-                        {"cse": True})
+        # outputs dense: the runtime's buffers and the C callers read full column-major arrays
+        f = ca.Function(name, [v for _, v in ins], [ca.densify(v) for _, v in outs], [k for k, _ in ins],
+                        [k for k, _ in outs], {"cse": True})
         out.append(Emitted(f, doc))
 
     add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.")
