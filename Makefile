@@ -35,7 +35,7 @@ models: $(STAMP)   ## regenerate generated/ (skips models whose derive/ sources 
 check-generated: $(STAMP)   ## regenerate into a temp folder and compare byte for byte
 	$(PY) -m derive --force --out $(TMPGEN)
 	@test "$(sort $(MODELS))" = "$(sort $(SOURCES))" || { echo "generated/ holds [$(MODELS)] but derive/models has [$(SOURCES)]: run make models"; rm -rf $(TMPGEN); exit 1; }
-	@for m in $(SOURCES); do diff -r generated/$$m $(TMPGEN)/$$m -x 'lib*' -x '__pycache__' || { echo "generated/$$m is not current: run make models"; rm -rf $(TMPGEN); exit 1; }; done
+	@for m in $(SOURCES); do diff -r generated/$$m $(TMPGEN)/$$m -x 'lib*' -x '__pycache__' -x 'timings.json' || { echo "generated/$$m is not current: run make models"; rm -rf $(TMPGEN); exit 1; }; done
 	@rm -rf $(TMPGEN); echo "generated/ is current"
 
 lib:   ## compile each model's generated C into a shared library the runtime picks up
@@ -49,6 +49,7 @@ clean-lib:
 
 bench: $(STAMP) lib   ## side-by-side timings (never asserted in tests)
 	$(PY) bench/calls.py
+	$(PY) bench/derive_stages.py
 	$(PY) bench/leonard_sweep.py
 	@test -f bench/homer_robustness.py && $(PY) bench/homer_robustness.py || true
 	$(PY) -m pip install -q "do-mpc>=5" || echo "do-mpc not installable: its column is skipped"

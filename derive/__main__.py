@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         worst = max(r.residual for r in d.residuals)
         print(f"{name}: {len(d.residuals)} cross-checks, worst relative residual {worst:.1e}; "
               f"wrote {folder} in {time.perf_counter() - t0:.1f} s")
+        print(f"{name}: stages " + ", ".join(f"{k} {v:.2f} s" for k, v in d.timings.items()))
     return 0
 
 

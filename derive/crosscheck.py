@@ -60,6 +60,7 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
     """
     rng = np.random.default_rng(seed)
     states = sample_states(model, rng, samples, signals=signals)
+    cfun = _constraint_functions(model, signals) if model.n_constraints else None
     results: list[PairResult] = []
     for mode in sorted({mode for _, mode in equations}):
         eqs = {meth: e for (meth, md), e in equations.items() if md == mode}
@@ -74,12 +75,12 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
                 res = max(_rel(x[n:n + m], y[n:n + m]) for x, y in zip(sol[a], sol[b]))
                 results.append(PairResult(mode, f"{a}~{b}", "lambda", res))
         if m and "kane" in eqs and "lagrange" in eqs:
-            results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals)
+            results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals, cfun)
             if n <= SYMBOLIC_MAX_COORDINATES and signals is None:
                 results += _reduced_symbolic(model, eqs["lagrange"], eqs["kane"], mode)
         for meth, e in eqs.items():
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
-                                      _constraint_residual(model, states, sol[meth], signals)))
+                                      _constraint_residual(model, states, sol[meth], cfun)))
     for r in results:
         if not r.residual <= tol:
             raise CrossCheckError(f"cross-check failed for model {model.name!r}, mode {r.mode!r}: "
@@ -106,11 +107,10 @@ def _constraint_functions(model: Model, signals):
     return sp.lambdify([sym.q, sym.qd, model.param_symbols], [A, Adot_qd], "numpy")
 
 
-def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], signals) -> float:
+def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], f) -> float:
     """|A qdd + Adot qd| relative to |Adot qd|: each method must satisfy the constraints."""
-    if not model.n_constraints:
+    if f is None:
         return 0.0
-    f = _constraint_functions(model, signals)
     worst = 0.0
     for s, z in zip(states, sol):
         Am, b = (np.asarray(v, dtype=float) for v in f(s["q"], s["qd"], [s["p"][p] for p in model.param_symbols]))
@@ -119,7 +119,7 @@ def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray]
 
 
 def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[dict], u_values: list,
-                   mode: str, signals=None) -> list[PairResult]:
+                   mode: str, signals, fA) -> list[PairResult]:
     """Kane's p reduced equations equal Lagrange's projected on the independent speeds.
 
     With qd = S nu (S = [I; -A_d^-1 A_i] in coordinate order), Kane's rows are
@@ -129,7 +129,6 @@ def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[d
     p = n - m
     ind, dep = kane.pieces["independent"], kane.pieces["dependent"]
     fl, fk = system_function(model, lag, signals), system_function(model, kane, signals)
-    fA = _constraint_functions(model, signals)
     worst_m, worst_f = 0.0, 0.0
     for s, u in zip(states, u_values):
         pv = [s["p"][k] for k in model.param_symbols]

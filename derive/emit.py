@@ -27,6 +27,7 @@ MANIFEST_VERSION = 1
 RESIDUAL_FLOOR = 1e-12
 SCALAR_OUTPUTS = {"T", "V", "cond"}  # kinetic and potential energy, condition number
 DERIVE_DIR = Path(__file__).parent
+TIMINGS = "timings.json"  # per-stage seconds of the last derivation (not committed, not in the manifest)
 
 
 @dataclass
@@ -327,12 +328,15 @@ def write(d: Derivation, out_root: Path) -> Path:
 
 def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
     _recover(out_root, name)
+    t0 = time.perf_counter()
     funcs = build_functions(d)
+    d.timings["emission: functions"] = time.perf_counter() - t0
     stage = out_root / f".staging-{name}-{os.getpid()}"
     if stage.exists():
         shutil.rmtree(stage)
     stage.mkdir()
     try:
+        t0 = time.perf_counter()
         for e in funcs:
             e.function.save(str(stage / f"{e.function.name()}.casadi"))
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
@@ -343,6 +347,8 @@ def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
         man = manifest(d, funcs, c_sha)
         man["files"] = {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(stage.iterdir())}
         (stage / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=False) + "\n")
+        d.timings["emission: files and C code"] = time.perf_counter() - t0
+        write_timings(d, stage)
         if os.environ.get("EOMC_TEST_STALL_BEFORE_SWAP"):  # lets a test kill us mid-regeneration
             time.sleep(float(os.environ["EOMC_TEST_STALL_BEFORE_SWAP"]))
         _swap(stage, out_root / name)
@@ -350,6 +356,14 @@ def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
         if stage.exists():
             shutil.rmtree(stage)
     return out_root / name
+
+
+def write_timings(d: Derivation, folder: Path) -> None:
+    """Seconds per derivation stage, beside the manifest (machine timings are not byte-stable, so
+    they stay out of the manifest and out of version control)."""
+    doc = {"model": d.model.name, "seconds": {k: round(v, 3) for k, v in d.timings.items()},
+           "total_seconds": round(sum(d.timings.values()), 3)}
+    (folder / TIMINGS).write_text(json.dumps(doc, indent=2) + "\n")
 
 
 def _keep_current_library(stage: Path, target: Path) -> None:

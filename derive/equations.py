@@ -158,6 +158,10 @@ def sample_states(model: Model, rng: np.random.Generator, count: int, signals=No
         qd[ind] = rng.normal(size=len(ind))
         if dep:
             Am = np.asarray(A_fn(q, pv), dtype=float)
+            if np.linalg.cond(Am[:, dep]) > 1e12:
+                names = [str(model.q[i].func) + "_d" for i in dep]
+                raise ModelError(f"model {model.name!r}: the constraints do not determine the dependent speeds "
+                                 f"{names} (their block of A(q) is singular); choose other independent speeds")
             qd[dep] = np.linalg.solve(Am[:, dep], -Am[:, ind] @ qd[ind])
         samples.append({"q": q, "qd": qd, "p": pvals})
     return samples
@@ -182,8 +186,13 @@ def _constraint_numerics(model: Model, signals):
     def solve(q, p):
         q = np.array(q, dtype=float)
         q[dep] = [g(p) for g in guess]
-        for _ in range(40):
+        for it in range(40):
             r, J = (np.asarray(v, dtype=float) for v in fJ(q, p))
+            if it == 0 and np.linalg.cond(J) > 1e12:
+                raise ModelError(f"model {model.name!r}: the holonomic constraints "
+                                 f"{[h.name for h in model.holonomic_constraints]} do not determine the dependent "
+                                 f"coordinates {[str(c.func) for c in model.dependent_coordinates]} (singular "
+                                 "Jacobian df/dq_dep); name the coordinates each constraint fixes")
             if np.max(np.abs(r)) < 1e-14:
                 return q
             try:

@@ -461,6 +461,23 @@ def _normal_pair(kin: Kinematics, j) -> tuple[ca.SX, ca.SX]:
 METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
 
 
+def _check_dependents(model: Model, kin: Kinematics) -> None:
+    """The constraints must determine the dependent coordinates and speeds (structurally)."""
+    if model.holonomic_constraints:
+        qdep = [model.q.index(c) for c in model.dependent_coordinates]
+        J = ca.jacobian(kin.holonomic(), kin.sig.q)[:, qdep]
+        if ca.sprank(J.sparsity()) < len(qdep):
+            raise ModelError(f"model {model.name!r}: the holonomic constraints "
+                             f"{[h.name for h in model.holonomic_constraints]} do not determine the dependent "
+                             f"coordinates {[str(c.func) for c in model.dependent_coordinates]} (singular Jacobian "
+                             "df/dq_dep); name the coordinates each constraint fixes")
+    ind, dep = independent_indices(model)
+    if dep and ca.sprank(kin.A[:, dep].sparsity()) < len(dep):
+        raise ModelError(f"model {model.name!r}: the constraints do not determine the dependent speeds "
+                         f"{[str(model.q[i].func) + '_d' for i in dep]} (their block of A(q) is singular); choose "
+                         "other independent speeds")
+
+
 def derive_all(model: Model, modes: list[str], timings: dict) -> tuple[dict, dict, Signals]:
     """Every method in every mode; returns ({(method, mode): Equations}, skipped, signals)."""
     import time
@@ -470,6 +487,7 @@ def derive_all(model: Model, modes: list[str], timings: dict) -> tuple[dict, dic
     for mode in modes:
         t0 = time.perf_counter()
         kin = Kinematics(model, sig, mode)
+        _check_dependents(model, kin)
         if sig.A is None:
             sig.A, sig.Adot_qd, sig.holonomic = kin.A, kin.Adot_qd, kin.holonomic()
         timings[f"kinematics ({mode})"] = time.perf_counter() - t0
