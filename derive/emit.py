@@ -25,7 +25,7 @@ from .sym2casadi import SympyToCasADi
 
 MANIFEST_VERSION = 1
 RESIDUAL_FLOOR = 1e-12
-SCALAR_OUTPUTS = {"T", "V", "cond"}  # kinetic and potential energy, condition number
+SCALAR_OUTPUTS = {"T", "V_gravity", "cond"}  # kinetic and potential energy, condition number
 DERIVE_DIR = Path(__file__).parent
 TIMINGS = "timings.json"  # per-stage seconds of the last derivation (not committed, not in the manifest)
 
@@ -88,7 +88,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
     add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.")
     add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).")
     if lag.sx is not None and md.gravity_field is not None:
-        add("potential_energy", [("q", q), ("p", p)], [("V", lag.sx["V"])], "Potential energy of gravity V(q).")
+        add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
         add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.sx["f"])],
             f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "

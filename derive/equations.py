@@ -128,8 +128,7 @@ def sample_states(model: Model, rng: np.random.Generator, count: int, signals=No
     independent speeds N(0, 1), dependent speeds solved from A qd = 0.
     """
     A_fn, hol = _constraint_numerics(model, signals)
-    ind = [model.qd.index(v) for v in model.independent_speeds] if model.n_constraints else list(range(len(model.q)))
-    dep = [i for i in range(len(model.q)) if i not in ind]
+    ind, dep = model.speed_indices()
     names = [p.name for p in model.parameters]
     exact = [{}] + list(model.crosscheck_parameters)  # the defaults and the declared sets, unperturbed
     spread = model.crosscheck_spread

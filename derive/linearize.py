@@ -130,13 +130,13 @@ def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
     import casadi as ca
 
     from .equations import solve_kkt
-    from .spatial import independent_indices, projection
+    from .spatial import projection
 
     lin = model.linearization
     _check_nominal(model, lin)
     sym = Symbols.of(model)
     n, m = len(model.q), model.n_constraints
-    ind, _ = independent_indices(model)
+    ind, _ = model.speed_indices()
     qdep = [model.q.index(c) for c in model.dependent_coordinates]
     qind = [i for i in range(n) if i not in qdep]
     full = [sym.q[i] for i in qind] + [sym.qd[i] for i in ind]
@@ -178,7 +178,7 @@ def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
         y = sig.converter(eqs.mode).matrices([sp.Matrix([sym.plain(model, model.outputs[k]) for k in members])])[0]
         y = ca.substitute(y, ca.vertcat(sig.q, sig.qd), ca.vertcat(q, qd))
         outputs[name] = ca.substitute(ca.jacobian(y, X), at, zero)[:, pick]
-    out = LinearModel(Fs, Gs, outputs, [str(v) for v in _nominal_input_values(lin, eqs)], declared)
+    out = LinearModel(Fs, Gs, outputs, _nominal_input_values(lin, eqs), declared)
     if lin.second_order is not None:
         out.second_order = second_order_split(model, Fs, Gs, sig, lin.second_order)
     return out
@@ -194,14 +194,13 @@ def _nominal_inputs_sx(model: Model, lin, eqs: Equations, sig, q0, qd0):
     import numpy as np
 
     from .equations import solve_kkt
-    from .spatial import independent_indices
 
     if eqs.inputs and lin.nominal_inputs is None:
         raise ModelError(f"model {model.name!r}: give nominal_inputs for the linearization (the CasADi route does "
                          "not solve for them)")
     u0 = SympyToCasADi({s: sig.base[s] for s in model.param_symbols}).matrices(
         [sp.Matrix(_nominal_input_values(lin, eqs)) if eqs.inputs else sp.zeros(0, 1)])[0]
-    ind, _ = independent_indices(model)
+    ind, _ = model.speed_indices()
     n, m = len(model.q), model.n_constraints
     z = solve_kkt(eqs.sx["matrix"], eqs.sx["rhs"], n, m)
     f = ca.Function("acc", [sig.q, sig.qd, sig.u[eqs.mode], sig.p], [z[ind]])

@@ -426,7 +426,7 @@ class Model:
         Without constraints every speed is independent.
         """
         n = len(self.q)
-        ind = [self.qd.index(v) for v in self.independent_speeds] if self.constraints else list(range(n))
+        ind = [self.qd.index(v) for v in self.independent_speeds] if self.n_constraints else list(range(n))
         return ind, [i for i in range(n) if i not in ind]
 
     @property

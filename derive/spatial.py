@@ -216,12 +216,6 @@ class Kinematics:
         return sum((-bk.m * ca.dot(self.gravity, bk.rG) for bk in self.bodies.values()), ca.SX(0))
 
 
-def independent_indices(model: Model) -> tuple[list[int], list[int]]:
-    n = len(model.q)
-    ind = [model.qd.index(v) for v in model.independent_speeds] if model.n_constraints else list(range(n))
-    return ind, [i for i in range(n) if i not in ind]
-
-
 def sparse_solve(A: ca.SX, B: ca.SX) -> ca.SX:
     """Solve ``A X = B`` through A's block triangular form (Dulmage-Mendelsohn): one small dense
     solve per diagonal block, back-substituted. Constraint matrices are sparse; a dense symbolic
@@ -307,7 +301,7 @@ def kane(kin: Kinematics) -> Equations:
     Frs = ca.SX.zeros(n, 1)
     for bk in kin.bodies.values():
         Frs -= ca.jacobian(bk.vG, qd).T @ (bk.m * bk.aG) + ca.jacobian(bk.w, qd).T @ bk.hdot
-    ind, dep = independent_indices(md)
+    ind, dep = md.speed_indices()
     S = projection(kin.A, ind, dep)
     rows = S.T @ (Fr + Frs)
     if m:
@@ -471,7 +465,7 @@ def _check_dependents(model: Model, kin: Kinematics) -> None:
                              f"{[h.name for h in model.holonomic_constraints]} do not determine the dependent "
                              f"coordinates {[str(c.func) for c in model.dependent_coordinates]} (singular Jacobian "
                              "df/dq_dep); name the coordinates each constraint fixes")
-    ind, dep = independent_indices(model)
+    ind, dep = model.speed_indices()
     if dep and ca.sprank(kin.A[:, dep].sparsity()) < len(dep):
         raise ModelError(f"model {model.name!r}: the constraints do not determine the dependent speeds "
                          f"{[str(model.q[i].func) + '_d' for i in dep]} (their block of A(q) is singular); choose "

@@ -34,6 +34,7 @@ extern "C" {
 #define casadi_f10 CASADI_PREFIX(f10)
 #define casadi_f11 CASADI_PREFIX(f11)
 #define casadi_f12 CASADI_PREFIX(f12)
+#define casadi_f13 CASADI_PREFIX(f13)
 #define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
@@ -11330,7 +11331,7 @@ CASADI_SYMBOL_EXPORT int kinetic_energy_work_bytes(casadi_int *sz_arg, casadi_in
   return 0;
 }
 
-/* potential_energy:(q[8],p[27])->(V) */
+/* potential_energy:(q[8],p[27])->(V_gravity) */
 static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15;
@@ -11461,7 +11462,7 @@ CASADI_SYMBOL_EXPORT const char* potential_energy_name_in(casadi_int i) {
 
 CASADI_SYMBOL_EXPORT const char* potential_energy_name_out(casadi_int i) {
   switch (i) {
-    case 0: return "V";
+    case 0: return "V_gravity";
     default: return 0;
   }
 }
@@ -29679,8 +29680,88 @@ CASADI_SYMBOL_EXPORT int linear_model_work_bytes(casadi_int *sz_arg, casadi_int*
   return 0;
 }
 
-/* benchmark_matrices:(p[27])->(M[2x2],C1[2x2],K0[2x2],K2[2x2]) */
+/* nominal_input:(p[27])->(u0[2]) */
 static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0;
+  a0=0.;
+  if (res[0]!=0) res[0][0]=a0;
+  if (res[0]!=0) res[0][1]=a0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f12(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void nominal_input_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int nominal_input_n_out(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_real nominal_input_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* nominal_input_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "u0";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* nominal_input_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s7;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int nominal_input_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* benchmark_matrices:(p[27])->(M[2x2],C1[2x2],K0[2x2],K2[2x2]) */
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -34767,7 +34848,7 @@ static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int benchmark_matrices(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f12(arg, res, iw, w, mem);
+  return casadi_f13(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int benchmark_matrices_checkout(void) {

@@ -233,6 +233,24 @@ int linear_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *
 #define linear_model_SZ_RES 2
 #define linear_model_SZ_IW 0
 #define linear_model_SZ_W 0
+int nominal_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int nominal_input_checkout(void);
+void nominal_input_release(int mem);
+void nominal_input_incref(void);
+void nominal_input_decref(void);
+casadi_int nominal_input_n_in(void);
+casadi_int nominal_input_n_out(void);
+casadi_real nominal_input_default_in(casadi_int i);
+const char* nominal_input_name_in(casadi_int i);
+const char* nominal_input_name_out(casadi_int i);
+const casadi_int* nominal_input_sparsity_in(casadi_int i);
+const casadi_int* nominal_input_sparsity_out(casadi_int i);
+int nominal_input_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int nominal_input_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define nominal_input_SZ_ARG 1
+#define nominal_input_SZ_RES 1
+#define nominal_input_SZ_IW 0
+#define nominal_input_SZ_W 0
 int benchmark_matrices(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int benchmark_matrices_checkout(void);
 void benchmark_matrices_release(int mem);

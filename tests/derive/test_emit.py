@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import signal
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 import sympy as sp
 
+from derive.emit import TIMINGS
 from derive.equations import Symbols, sample_states
 
 REPO = Path(__file__).resolve().parents[2]
@@ -63,17 +65,20 @@ def test_forward_dynamics_equals_sympy_kkt_solve(leonard_derivation, leonard, mo
         assert lam == pytest.approx(z[3], rel=1e-12, abs=1e-12)
 
 
-@pytest.mark.parametrize("name", ["leonard", "homer"])
+@pytest.mark.parametrize("name", ["leonard", "homer", "whipple"])
 def test_regeneration_is_deterministic_and_generated_is_current(tmp_path, name):
-    """What `make check-generated` does: regenerate in a fresh process and compare byte for byte."""
+    """What `make check-generated` does: regenerate in a fresh process and compare byte for byte
+    (the stage timings beside the manifest are machine timings, never compared)."""
     out = tmp_path / "gen"
     subprocess.run([sys.executable, "-m", "derive", name, "--force", "--out", str(out)], check=True,
                    cwd=REPO, capture_output=True)
     ours = REPO / "generated" / name
-    for f in sorted((out / name).iterdir()):
+    fresh = [f for f in sorted((out / name).iterdir()) if f.name != TIMINGS]
+    for f in fresh:
         assert f.read_bytes() == (ours / f.name).read_bytes(), f"generated/{name}/{f.name} is not current"
-    listed = {f.name for f in ours.iterdir() if not f.name.startswith("lib")}
-    assert listed == {f.name for f in (out / name).iterdir()}
+    listed = {f.name for f in ours.iterdir() if not f.name.startswith("lib") and f.name != TIMINGS}
+    assert listed == {f.name for f in fresh}
+    assert set(json.loads((out / name / TIMINGS).read_text())["seconds"]) >= {"cross-check", "emission: functions"}
 
 
 def _tree_hash(folder: Path) -> str:
