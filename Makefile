@@ -60,3 +60,4 @@ reports: $(STAMP)   ## full thesis reproductions into reports/
 	$(PY) -m runtime report leonard --out reports/leonard
 	$(PY) -m runtime report homer --out reports/homer
 	$(PY) -m runtime report mpc --out reports/mpc
+	$(PY) -m runtime report whipple --out reports/whipple
