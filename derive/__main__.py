@@ -36,7 +36,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: up to date with derive/ (use --force to regenerate)")
             continue
         try:
-            d = derive(load_model(name), samples=args.samples)
+            t_build = time.perf_counter()
+            model = load_model(name)
+            t_build = time.perf_counter() - t_build
+            d = derive(model, samples=args.samples)
+            d.timings = {"model description": t_build, **d.timings}
             folder = write(d, args.out)
         except ModelError as exc:
             print(f"error: {exc}", file=sys.stderr)

@@ -184,14 +184,11 @@ def _constraint_numerics(model: Model, signals):
 
     def solve(q, p):
         q = np.array(q, dtype=float)
-        q[dep] = [g(p) for g in guess]
-        for it in range(40):
+        for k, g in zip(dep, guess):
+            if g is not None:
+                q[k] = g(p)
+        for _ in range(40):
             r, J = (np.asarray(v, dtype=float) for v in fJ(q, p))
-            if it == 0 and np.linalg.cond(J) > 1e12:
-                raise ModelError(f"model {model.name!r}: the holonomic constraints "
-                                 f"{[h.name for h in model.holonomic_constraints]} do not determine the dependent "
-                                 f"coordinates {[str(c.func) for c in model.dependent_coordinates]} (singular "
-                                 "Jacobian df/dq_dep); name the coordinates each constraint fixes")
             if np.max(np.abs(r)) < 1e-14:
                 return q
             try:
@@ -207,7 +204,8 @@ def _constraint_numerics(model: Model, signals):
 
 
 def nominal_guess(model: Model) -> list:
-    """Starting values p -> q_dep for the dependent coordinates: the nominal at t = 0, else 0."""
+    """Starting values p -> q_dep for the dependent coordinates: the nominal at t = 0 where the model
+    declares one, else None (Newton starts from the random draw)."""
     out = []
     lin = model.linearization
     for c in model.dependent_coordinates:
@@ -215,7 +213,7 @@ def nominal_guess(model: Model) -> list:
             expr = sp.sympify(lin.nominal[c]).subs(T, 0)
             out.append(sp.lambdify([model.param_symbols], expr, "math"))
         else:
-            out.append(lambda p: 0.0)
+            out.append(None)
     return out
 
 

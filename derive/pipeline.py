@@ -63,8 +63,10 @@ def casadi_route(model: Model) -> bool:
 
 def derive(model: Model, samples: int = 24) -> Derivation:
     """Three methods per input mode, cross-checked; linear models where a nominal is declared."""
-    model.validate()
     timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model.validate()
+    timings["validation"] = time.perf_counter() - t0
     modes = [mode for mode in MODES if has_mode(model, mode)]
     if casadi_route(model):
         equations, skipped, signals = spatial.derive_all(model, modes, timings)

@@ -425,11 +425,14 @@ def newton_euler(kin: Kinematics) -> Equations:
     if m:
         rows.append(kin.A @ qdd + kin.Adot_qd)
     rows = ca.vertcat(*rows)
+    # rows that vanish identically (a body that cannot turn or leave the plane, with nothing acting
+    # there: a particle's moment rows) carry no information
+    rows = ca.vertcat(*[rows[i] for i in range(rows.shape[0]) if not rows[i].is_zero()])
     z = ca.vertcat(qdd, lam, *extra)
     if rows.shape[0] != z.shape[0]:
         per = "3 per planar body" if planar else "6 per body"
-        raise NotApplicable(f"model {md.name!r}: Newton-Euler has {rows.shape[0]} equations ({per} + {m} "
-                            f"constraints) for {z.shape[0]} unknowns ({n} accelerations, {m} constraint reactions, "
+        raise NotApplicable(f"model {md.name!r}: Newton-Euler has {rows.shape[0]} non-trivial equations (up to "
+                            f"{per}, + {m} constraints) for {z.shape[0]} unknowns ({n} accelerations, {m} constraint reactions, "
                             f"{z.shape[0] - n - m} joint and support reactions); declare the joints (with axes) "
                             "and supports that hold each body")
     K, rhs = _split(-rows, z)

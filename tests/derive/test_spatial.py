@@ -193,3 +193,42 @@ def test_singular_choice_of_dependent_speeds():
     md.independent_speeds = [x.diff(T), y.diff(T), phi.diff(T)]  # the contact speeds are what rolling fixes
     with pytest.raises(ModelError, match=r"model 'disc': the constraints do not determine the dependent speeds"):
         derive(md, samples=20)
+
+
+def cartesian_pendulum(reaction: bool) -> Model:
+    """A bob on a rod of length l in Cartesian coordinates: holonomic sqrt(x^2 + y^2) - l = 0 fixing y,
+    gravity along +y (y down); the rod's tension is the constraint's reaction when declared."""
+    md = Model("bob")
+    m = md.parameter("m", 1.3, "kg", "bob mass")
+    ln = md.parameter("l", 1.5, "m", "rod length")
+    g = md.parameter("g", 9.81, "m/s^2", "gravity")
+    x, y = md.coordinates("x y")
+    md.independent_speeds = [x.diff(T)]
+    N, O = md.inertial_frame("N")
+    md.gravity(g * N.y)
+    bob = O.locatenew("B", x * N.x + y * N.y)
+    md.body("bob", bob, N, m, inertia_dyadic=inertia(N, 0, 0, 0))
+    radial = (x * N.x + y * N.y) / sp.sqrt(x**2 + y**2)
+    md.holonomic("rod", sp.sqrt(x**2 + y**2) - ln, y, reaction=(bob, radial, "bob") if reaction else None)
+    md.crosscheck_spread = 1.0  # |x| < l: the rod reaches
+    return md
+
+
+def test_holonomic_constraint_declared_as_a_position_equation(tmp_path):
+    d = derive(cartesian_pendulum(reaction=True), samples=20)
+    assert not d.skipped and max(r.residual for r in d.residuals) < 1e-10
+    write(d, tmp_path)
+    bob = runtime.load("bob", root=tmp_path)
+    m, ln, g, speed = 1.3, 1.5, 9.81, 2.0
+    q, qd = np.array([0.0, ln]), np.array([speed, 0.0])  # at the bottom, moving sideways
+    qdd = bob.forward_dynamics(q, qd, [])
+    assert qdd == pytest.approx([0.0, -speed**2 / ln], rel=1e-12, abs=1e-12)  # centripetal, no tangential
+    # the multiplier is the force along +radial (outwards): minus the rod tension m g + m v^2 / l
+    assert bob.multipliers(q, qd, []) == pytest.approx([-(m * g + m * speed**2 / ln)], rel=1e-12)
+    assert bob.holonomic_residual(q) == pytest.approx([0.0], abs=1e-15)
+
+
+def test_holonomic_constraint_without_a_reaction_skips_newton_euler():
+    d = derive(cartesian_pendulum(reaction=False), samples=20)
+    assert "declares no reaction" in d.skipped["newton_euler"]
+    assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange"}
