@@ -30,12 +30,9 @@ from sympy.physics.mechanics import ReferenceFrame
 from sympy.physics.vector import Vector
 
 from .equations import Equations, Symbols, mode_inputs, mode_loads
+from .methods.newton_euler import NotApplicable  # one "method does not apply" error for both routes
 from .model import GROUND, T, Model, ModelError
 from .sym2casadi import SympyToCasADi
-
-
-class NotApplicable(ModelError):
-    """This method cannot derive the model; the others still can (the manifest records why)."""
 
 
 @dataclass
@@ -327,7 +324,7 @@ def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[
     is formed and solved (never the n x n mass matrix).
     """
     sig = kin.sig
-    q, qd, qdd = sig.q, sig.qd, sig.qdd
+    q, qd = sig.q, sig.qd
     n = qd.shape[0]
     c = ca.SX.zeros(n, 1)
     if dep:
