@@ -155,5 +155,11 @@ def envelope_ratio(run: dict) -> float:
 
 from runtime.studies import Study, register  # noqa: E402
 
+
+def demo() -> None:
+    """The quick bicycle report (matrices, speeds, short runs)."""
+    run_report(out=Path("reports") / "demo" / "whipple", quick=True)
+
+
 register(Study("whipple", "Whipple bicycle: the Meijaard et al. (2007) benchmark from the generated model",
-               run_report, parts=PARTS, order=40))
+               run_report, parts=PARTS, demo=demo, order=40))
