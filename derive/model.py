@@ -276,13 +276,15 @@ class Model:
         return syms
 
     def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, izz: sp.Expr = 0,
-             ixx: sp.Expr = 0, iyy: sp.Expr = 0, inertia_dyadic=None) -> Body:
-        """A rigid body with central inertia diag(ixx, iyy, izz) in its own frame, or any
-        central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame)."""
-        if inertia_dyadic is not None and any(sp.sympify(v) != 0 for v in (izz, ixx, iyy)):
-            raise ModelError(f"model {self.name!r}: body {name!r} gives both an inertia dyadic and diagonal "
-                             "moments; give one of them")
-        dyadic = inertia_dyadic if inertia_dyadic is not None else inertia(frame, ixx, iyy, izz)
+             ixx: sp.Expr = 0, iyy: sp.Expr = 0, ixy: sp.Expr = 0, iyz: sp.Expr = 0, izx: sp.Expr = 0,
+             inertia_dyadic=None) -> Body:
+        """A rigid body with its central inertia: the six tensor entries in its own frame, or any
+        central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame fixed in the body)."""
+        comps = (ixx, iyy, izz, ixy, iyz, izx)
+        if inertia_dyadic is not None and any(sp.sympify(v) != 0 for v in comps):
+            raise ModelError(f"model {self.name!r}: body {name!r} gives both an inertia dyadic and inertia "
+                             "components; give one of them")
+        dyadic = inertia_dyadic if inertia_dyadic is not None else inertia(frame, *comps)
         b = Body(name, masscenter, frame, sp.sympify(mass), dyadic)
         self.bodies.append(b)
         return b

@@ -44,8 +44,11 @@ def disc(holonomic: bool = False, products: bool = False, linearize: bool = Fals
         centre = O.locatenew("C", x * N.x + y * N.y + z * N.z)
     else:
         centre = O.locatenew("P", x * N.x + y * N.y).locatenew("C", -md.disc_contact_offset(R.y, r, N.z))
-    k = md.parameter("k", 0.004, "kg m^2", "product of inertia (unbalanced wheel)") if products else 0
-    md.body("wheel", centre, W, m, inertia_dyadic=inertia(W, A, C, A, 0, 0, k))
+    if products:  # an unbalanced wheel, given by its six tensor entries
+        k = md.parameter("k", 0.004, "kg m^2", "product of inertia (tensor entry xz)")
+        md.body("wheel", centre, W, m, ixx=A, iyy=C, izz=A, izx=k)
+    else:
+        md.body("wheel", centre, W, m, inertia_dyadic=inertia(W, A, C, A))
     md.rolling_disc("wheel", "wheel", centre, R.y, r, dependent=z if holonomic else None)
     (tau,) = md.input("tau")
     md.torque(tau * R.y, "wheel")
