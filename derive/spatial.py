@@ -129,6 +129,8 @@ class BodyKin:
     w: ca.SX
     alpha: ca.SX
     frame: ReferenceFrame
+    aG0: ca.SX  # aG and alpha at qdd = 0
+    alpha0: ca.SX
 
     @property
     def hdot(self) -> ca.SX:
@@ -146,11 +148,11 @@ class Kinematics:
         for b in model.bodies:
             rG = self.position(b.masscenter)
             vG = ca.jtimes(rG, q, qd)
-            aG = ca.jtimes(vG, q, qd) + ca.jtimes(vG, qd, qdd)
             w = self.low.vector(b.frame.ang_vel_in(model.frame))
-            alpha = ca.jtimes(w, q, qd) + ca.jtimes(w, qd, qdd)
+            aG0, alpha0 = ca.jtimes(vG, q, qd), ca.jtimes(w, q, qd)  # the parts without qdd
             self.bodies[b.name] = BodyKin(b.name, self.low.scalars([b.mass]), self.low.dyadic(b.inertia, b.frame),
-                                          rG, vG, aG, w, alpha, b.frame)
+                                          rG, vG, aG0 + ca.jtimes(vG, qd, qdd), w, alpha0 + ca.jtimes(w, qd, qdd),
+                                          b.frame, aG0, alpha0)
         self.gravity = self.low.vector(model.gravity_field) if model.gravity_field is not None else None
         self.A, self.Adot_qd = self._constraints()
         self.loads = [(body, None if kind == "torque" else self.position(point), self.low.vector(vec))
@@ -164,23 +166,39 @@ class Kinematics:
         return bk.vG + ca.cross(bk.w, rP - bk.rG)
 
     def _constraints(self) -> tuple[ca.SX, ca.SX]:
-        """A(q) (no-slip rows, then holonomic gradients) and Adot qd = d/dt(A) qd by jtimes."""
+        """A(q) (no-slip rows, then holonomic gradients) and Adot qd.
+
+        A material no-slip row is ``d . (vG + w x r)`` with ``r = P(q) - G(q)``; its bias (the row's
+        time derivative at qdd = 0) is ``d' . v + d . (aG0 + alpha0 x r + w x r')``, reusing the bodies'
+        accelerations. ``r'`` is the derivative of the offset, not ``w x r``: a contact point moves
+        along the rim, so the material point's acceleration would be the wrong bias. Other rows
+        are differentiated along qd by ``jtimes``.
+        """
         md, q, qd = self.model, self.sig.q, self.sig.qd
-        rows = []
+        rows, bias = [], []
         for c in md.constraints:
             rP = self.position(c.point)
-            v = ca.jtimes(rP, q, qd) if c.geometric else self.material_velocity(rP, c.body)
-            rows.append(ca.dot(self.low.vector(c.direction), v))
+            d = self.low.vector(c.direction)
+            if c.geometric:
+                v = ca.jtimes(rP, q, qd)
+                rows.append(ca.dot(d, v))
+                bias.append(ca.jtimes(rows[-1], q, qd))  # the row is linear in qd
+                continue
+            bk = self.bodies[c.body]
+            r = rP - bk.rG
+            v = bk.vG + ca.cross(bk.w, r)
+            a0 = bk.aG0 + ca.cross(bk.alpha0, r) + ca.cross(bk.w, ca.jtimes(r, q, qd))
+            rows.append(ca.dot(d, v))
+            bias.append(ca.dot(ca.jtimes(d, q, qd), v) + ca.dot(d, a0))
         n = len(md.q)
         if md.holonomic_constraints:
             f = self.holonomic()
-            rows += [ca.jtimes(f[i], q, qd) for i in range(f.shape[0])]
+            for i in range(f.shape[0]):
+                rows.append(ca.jtimes(f[i], q, qd))
+                bias.append(ca.jtimes(rows[-1], q, qd))
         if not rows:
             return ca.SX(0, n), ca.SX(0, 1)
-        vel = ca.vertcat(*rows)
-        A = ca.jacobian(vel, qd)
-        Aqd = A @ qd
-        return A, ca.jtimes(Aqd, q, qd)
+        return ca.jacobian(ca.vertcat(*rows), qd), ca.vertcat(*bias)
 
     def holonomic(self) -> ca.SX:
         return self.low.scalars([h.expr for h in self.model.holonomic_constraints])
@@ -336,8 +354,8 @@ def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[
     for bk in kin.bodies.values():
         JG, Jw = ca.jacobian(bk.vG, qd), ca.jacobian(bk.w, qd)
         VG, Vw = JG @ S, Jw @ S
-        aG0 = JG @ c + ca.jtimes(bk.vG, q, qd)
-        al0 = Jw @ c + ca.jtimes(bk.w, q, qd)
+        aG0 = JG @ c + bk.aG0
+        al0 = Jw @ c + bk.alpha0
         Iw = bk.I @ Vw
         Mt += bk.m * (VG.T @ VG) + Vw.T @ Iw
         F = -bk.m * aG0 + (bk.m * kin.gravity if kin.gravity is not None else 0)
