@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.python_runs > 0:
             t0 = time.perf_counter()
             for run in runs[:: max(1, len(runs) // args.python_runs)][: args.python_runs]:
-                study.loop.simulate_python(study.start(traj), study.stack(traj), run, period=T)
+                study.loop.simulate_python(study.start(traj), study.stack(traj), run, Ts=T)
             t_py = (time.perf_counter() - t0) / args.python_runs
 
     n, K = len(runs), len(traj.t)

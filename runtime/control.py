@@ -32,7 +32,7 @@ import numpy as np
 import scipy.linalg
 
 from runtime.estimation import steady_state_kalman
-from runtime.lti import as_matrix
+from runtime.validation import as_matrix
 
 __all__ = [
     "dlqr",

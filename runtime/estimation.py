@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from runtime.lti import as_matrix, as_vector
+from runtime.validation import as_matrix, as_vector
 
 __all__ = [
     "SteadyStateKalman",

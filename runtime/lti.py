@@ -18,9 +18,9 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from runtime.validation import as_matrix, period
+
 __all__ = [
-    "as_matrix",
-    "as_vector",
     "c2d",
     "discretize_noise",
     "process_noise",
@@ -31,102 +31,6 @@ __all__ = [
     "RankDrop",
     "rank_drop_scan",
 ]
-
-
-# --------------------------------------------------------------------------- validation
-def as_matrix(
-    name: str,
-    value: object,
-    *,
-    rows: int | None = None,
-    cols: int | None = None,
-    square: bool = False,
-    symmetric: bool = False,
-    psd: bool = False,
-    pd: bool = False,
-) -> np.ndarray:
-    """Convert ``value`` to a finite 2-D float array or raise ``ValueError`` naming it.
-
-    Parameters
-    ----------
-    name : str
-        Argument name used in error messages.
-    value : array_like
-        The matrix.
-    rows, cols : int, optional
-        Required number of rows / columns.
-    square : bool
-        Require a square matrix.
-    symmetric : bool
-        Require symmetry (to 1e-10 relative); the result is symmetrized exactly.
-    psd, pd : bool
-        Require positive semi-definite / positive definite (implies ``symmetric``).
-
-    Returns
-    -------
-    numpy.ndarray
-        A float64 copy-free view when possible.
-
-    Raises
-    ------
-    ValueError
-        On wrong dimensionality, shape, NaN/Inf, asymmetry or definiteness.
-    """
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric matrix: {exc}") from None
-    if a.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D matrix, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or Inf")
-    if rows is not None and a.shape[0] != rows:
-        raise ValueError(f"{name} must have {rows} rows, got shape {a.shape}")
-    if cols is not None and a.shape[1] != cols:
-        raise ValueError(f"{name} must have {cols} columns, got shape {a.shape}")
-    symmetric = symmetric or psd or pd
-    if (square or symmetric) and a.shape[0] != a.shape[1]:
-        raise ValueError(f"{name} must be square, got shape {a.shape}")
-    if symmetric:
-        a = _check_symmetric(name, a)
-    if psd or pd:
-        _check_definite(name, a, strict=pd)
-    return a
-
-
-def as_vector(name: str, value: object, size: int) -> np.ndarray:
-    """Convert ``value`` to a finite 1-D float array of ``size`` entries or raise ``ValueError`` naming it."""
-    v = np.asarray(value, dtype=float)
-    if v.shape != (size,):
-        raise ValueError(f"{name} must have shape ({size},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} contains NaN or Inf")
-    return v
-
-
-def _check_symmetric(name: str, a: np.ndarray) -> np.ndarray:
-    scale = max(np.abs(a).max(), np.finfo(float).tiny)
-    if np.abs(a - a.T).max() > 1e-10 * scale:
-        raise ValueError(f"{name} must be symmetric")
-    return 0.5 * (a + a.T)
-
-
-def _check_definite(name: str, a: np.ndarray, strict: bool) -> None:
-    if a.size == 0:
-        return
-    eig = np.linalg.eigvalsh(a)
-    floor = -1e-12 * max(abs(eig[-1]), 1.0)
-    if strict and eig[0] <= 0.0:
-        raise ValueError(f"{name} must be positive definite (min eigenvalue {eig[0]:.3g})")
-    if not strict and eig[0] < floor:
-        raise ValueError(f"{name} must be positive semi-definite (min eigenvalue {eig[0]:.3g})")
-
-
-def _check_period(Ts: float) -> float:
-    Ts = float(Ts)
-    if not np.isfinite(Ts) or Ts <= 0.0:
-        raise ValueError(f"Ts must be a finite positive sample period, got {Ts}")
-    return Ts
 
 
 # --------------------------------------------------------------------------- discretization
@@ -155,7 +59,7 @@ def c2d(F: np.ndarray, G: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray
     F = as_matrix("F", F, square=True)
     n = F.shape[0]
     G = np.zeros((n, 0)) if np.size(G) == 0 else as_matrix("G", G, rows=n)
-    Ts = _check_period(Ts)
+    Ts = period(Ts)
     m = G.shape[1]
     block = np.zeros((n + m, n + m))
     block[:n, :n] = F
@@ -189,7 +93,7 @@ def discretize_noise(F: np.ndarray, Qc: np.ndarray, Ts: float) -> np.ndarray:
     F = as_matrix("F", F, square=True)
     n = F.shape[0]
     Qc = as_matrix("Qc", Qc, rows=n, psd=True)
-    Ts = _check_period(Ts)
+    Ts = period(Ts)
     block = np.zeros((2 * n, 2 * n))
     block[:n, :n] = -F
     block[:n, n:] = Qc

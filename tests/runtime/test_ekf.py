@@ -12,6 +12,7 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.signal
 from scipy.integrate import solve_ivp
 
 from runtime import ekf as E
@@ -339,6 +340,25 @@ def test_zero_jerk_steady_state_gain_matches_dlqe(T, q, s):
     np.testing.assert_allclose(zj.kalman[0].P_prior, P, rtol=1e-8)
 
 
+def _lfilter_rounding_bound(zj, axis: int, row: int, y: np.ndarray, out: np.ndarray) -> float:
+    """First-order worst-case rounding error of one output row of ``ZeroJerkFilter.run``.
+
+    ``run`` evaluates ``num(z) / den(z)`` with ``scipy.signal.lfilter`` (direct form II
+    transposed, ``n = 3`` states). Per sample each of the ``n + 1`` state updates rounds at
+    most ``eps`` times what it adds up, ``|num|_1 max|y| + |den|_1 max|out|``, and the
+    recursion carries an error into the output with gain at most ``|g|_1``, ``g`` the impulse
+    response of ``1 / den``. The poles sit near ``z = 1`` (slow filter), so ``|g|_1`` is large
+    (about 230 here) and so is the acceleration row's ``|num|_1`` (about 1/T^2 scale): that
+    conditioning, not the arithmetic of one machine, sets the tolerance.
+    """
+    num, den = scipy.signal.ss2tf(zj.A[axis], zj.K[:, axis:axis + 1], zj.A[axis], zj.K[:, axis:axis + 1])
+    impulse = np.zeros(4000)
+    impulse[0] = 1.0
+    g1 = np.abs(scipy.signal.lfilter([1.0], den, impulse)).sum()
+    size = np.abs(num[row]).sum() * np.abs(y).max() + np.abs(den).sum() * np.abs(out).max()
+    return float((len(den)) * np.finfo(float).eps * size * g1)
+
+
 def test_zero_jerk_tracks_constant_acceleration_without_bias():
     """A quadratic position is inside the model: after the transient the velocity and
     acceleration estimates are exact (no lag); a cubic leaves a constant velocity bias."""
@@ -349,9 +369,10 @@ def test_zero_jerk_tracks_constant_acceleration_without_bias():
     y = np.column_stack([c[0] + c[1] * t + c[2] * t**2, 0.01 * t**3])
     out = zj.run(y)
     tail = slice(2000, None)
-    np.testing.assert_allclose(out[tail, 0, 0], y[tail, 0], rtol=0, atol=1e-11)
-    np.testing.assert_allclose(out[tail, 1, 0], c[1] + 2 * c[2] * t[tail], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(out[tail, 2, 0], 2 * c[2], rtol=0, atol=1e-9)
+    exact = [y[:, 0], c[1] + 2 * c[2] * t, np.full_like(t, 2 * c[2])]
+    for row in range(3):
+        tol = _lfilter_rounding_bound(zj, 0, row, y[:, 0], exact[row])
+        np.testing.assert_allclose(out[tail, row, 0], exact[row][tail], rtol=0, atol=tol)
     # constant jerk j: error e = x - x_hat obeys e_k = A e_(k-1) + (I - K H) d, so it settles at
     # (I - A)^-1 (I - K H) d with d the jerk's increment of [p, v, a] over one period
     j = 0.06
@@ -377,7 +398,7 @@ def test_zero_jerk_run_equals_recursion_and_frequency_response():
     zj.reset(x0)
     np.testing.assert_allclose(np.array([zj.step(v)[:, 0] for v in y]), np.array(ref), rtol=1e-12, atol=1e-15)
     w = np.array([0.5, 5.0, 50.0])
-    z = np.exp(1j * w * zj.T)
+    z = np.exp(1j * w * zj.Ts)
     A = zj.A[0]
     direct = np.array([zi * np.linalg.solve(zi * np.eye(3) - A, K) for zi in z])
     np.testing.assert_allclose(zj.frequency_response(w)[:, :, 0], direct, rtol=1e-9)

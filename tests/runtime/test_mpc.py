@@ -351,14 +351,14 @@ def test_unicycle_tracks_a_line():
     plant = rk4_step(f, Ts, 8)
     res = run_closed_loop(mpc, plant, [0.0, 1.0, 0.0], T, xr, ur)
     assert res.x.shape == (T + 1, 3) and res.u.shape == (T, 2) and res.step_time.shape == (T,)
-    assert np.all(res.status == SOLVED) and not res.fallback.any() and mpc.stats.fallbacks == 0
+    assert np.all(res.extra["status_val"] == SOLVED) and not res.fallback.any() and mpc.stats.fallbacks == 0
     assert np.all(res.u >= s.u_min - 1e-9) and np.all(res.u <= s.u_max + 1e-9)
     assert np.isclose(res.u[:, 1].min(), -1.5, atol=1e-4)  # turn-rate limit was active
     normal = np.array([-np.sin(psi), np.cos(psi)])
     cross = (res.x[:, :2] - xr[: T + 1, :2]) @ normal
     assert abs(cross[0]) > 0.8 and np.abs(cross[-20:]).max() < 1e-3
     np.testing.assert_allclose(res.x[-1], xr[T], atol=1e-3)
-    assert np.median(res.iterations[-50:]) <= 10  # the shifted warm start works
+    assert np.median(res.extra["iterations"][-50:]) <= 10  # the shifted warm start works
 
 
 # --------------------------------------------------------------------------- failures

@@ -1,4 +1,4 @@
-"""runtime.simulate on HOMER, each piece against an independent route.
+"""runtime.plant and runtime.closed_loop on HOMER, each piece against an independent route.
 
 * plant: the [q, nu] RK4 rollout against scipy's solve_ivp on the full [q, qd] system (same
   generated forward dynamics, speeds from the SymPy oracle), asymmetric pivots;
@@ -19,7 +19,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import runtime
-from runtime.simulate import ClosedLoop, ConstrainedPlant, Run, compile_function
+from runtime.casadi_tools import CHUNK, compile_c, mapaccum_nested
+from runtime.closed_loop import ClosedLoop, Run
+from runtime.plant import ConstrainedPlant
 from tests.oracles import homer_thesis as ho
 
 ASYM = {"phi1": 0.2, "phi2": 2.3, "phi3": 4.0}
@@ -66,7 +68,7 @@ def test_rollout_matches_solve_ivp(homer):
     Y = np.array(Y)
     err = {}
     for n in (4, 8):
-        z = plant.rollout(np.r_[q0, qd0[:3]], U, ASYM, period=T, substeps=n)["z"]
+        z = plant.rollout(np.r_[q0, qd0[:3]], U, ASYM, Ts=T, substeps=n)["z"]
         err[n] = max(np.abs(z[:, :6] - Y[:, :6]).max(), np.abs(z[:, 6:] - Y[:, 6:9]).max())
     assert err[8] < 1e-8
     assert 12.0 < err[4] / err[8] < 20.0  # 16 for a fourth-order method
@@ -81,7 +83,7 @@ def test_constraints_and_energy_without_input(homer):
     drift = {}
     for T in (0.08, 0.04):
         K = int(round(20.0 / T))
-        out = plant.rollout(z0, np.zeros((K, 6)), ASYM, period=T, substeps=4)
+        out = plant.rollout(z0, np.zeros((K, 6)), ASYM, Ts=T, substeps=4)
         assert np.max(out["residual"]) < 1e-13
         E = out["energy"]
         drift[T] = np.max(np.abs(E - E[0])) / E[0]
@@ -92,7 +94,7 @@ def test_constraints_and_energy_without_input(homer):
 def test_initial_energy_matches_oracle(homer):
     plant = ConstrainedPlant(homer)
     q0 = np.array([0.0, 0.0, 0.2, 0.5, -0.3, 1.1])
-    out = plant.rollout(np.r_[q0, 0.2, -0.1, 0.4], np.zeros((1, 6)), ASYM, period=0.01, substeps=1)
+    out = plant.rollout(np.r_[q0, 0.2, -0.1, 0.4], np.zeros((1, 6)), ASYM, Ts=0.01, substeps=1)
     qd = ho.manifold_velocity(q0, [0.2, -0.1, 0.4], ASYM)
     _, M, *_ = ho.evaluate_pieces(q0, qd, ASYM)
     assert out["energy"][0] == pytest.approx(0.5 * qd @ M @ qd, rel=1e-12)
@@ -151,7 +153,7 @@ def test_pd_gives_sampled_error_dynamics(pd_loop, L):
     Kp, Kd, T, off = 10.0, 6.0, 0.02, 0.01
     K = 150
     runs = [Run(Kp=Kp, Kd=Kd, latency_steps=L)] * 3
-    res = pd_loop.simulate(_offset_starts(off), _rest_reference(K, POSE), runs, period=T, trace=True)
+    res = pd_loop.simulate(_offset_starts(off), _rest_reference(K, POSE), runs, Ts=T, trace=True)
     pred = _lti_response(_ct_loop(Kp, Kd, T, L), off, K, L)
     for i, tol in ((0, 1e-12), (1, 1e-12), (2, 2e-6)):
         e = res.trace["e"][i]
@@ -169,7 +171,7 @@ def test_pd_approaches_continuous_solution(pd_loop):
     for T in (0.005, 0.0025):
         K = int(round(3.0 / T))
         res = pd_loop.simulate(_offset_starts(off), _rest_reference(K, POSE), [Run(Kp=Kp, Kd=Kd)] * 3,
-                               period=T, trace=True)
+                               Ts=T, trace=True)
         sys = control.ss([[0, 1], [-Kp, -Kd]], np.zeros((2, 1)), [[1, 0]], 0)
         ref = control.initial_response(sys, T=res.trace["t"], X0=[off, 0.0]).outputs
         dev[T] = max(float(np.abs(res.trace["e"][i, :, i] - np.ravel(ref)).max()) for i in range(3))
@@ -184,7 +186,7 @@ def test_pd_on_a_moving_reference(pd_loop):
     ref = np.column_stack([POSE + 0.5 * np.outer(t ** 2, a), np.outer(t, a), np.tile(a, (K, 1))])
     off = -0.004  # behind the reference: the base never reverses, the casters keep trailing
     q0 = _aligned(POSE + [off, 0.0, 0.0], a)
-    res = pd_loop.simulate(q0, ref, [Run(Kp=10.0, Kd=6.0)], period=T, trace=True)
+    res = pd_loop.simulate(q0, ref, [Run(Kp=10.0, Kd=6.0)], Ts=T, trace=True)
     pred = _lti_response(_ct_loop(10.0, 6.0, T), off, K)
     np.testing.assert_allclose(res.trace["e"][0, :, 0], pred, atol=1e-12)
 
@@ -198,7 +200,7 @@ def test_pd_with_rotation_converges_with_the_period(pd_loop):
         a = np.array([0.05, -0.03, 0.1])
         ref = np.column_stack([POSE + 0.5 * np.outer(t ** 2, a), np.outer(t, a), np.tile(a, (K, 1))])
         off = np.array([-0.004, 0.002, -0.003])
-        res = pd_loop.simulate(_aligned(POSE + off, a), ref, [Run(Kp=10.0, Kd=6.0)], period=T, trace=True)
+        res = pd_loop.simulate(_aligned(POSE + off, a), ref, [Run(Kp=10.0, Kd=6.0)], Ts=T, trace=True)
         A = _ct_loop(10.0, 6.0, T)
         dev[T] = max(np.abs(res.trace["e"][0, :, i] - _lti_response(A, off[i], K)).max() for i in range(3))
     assert dev[0.01] < 2e-5
@@ -211,7 +213,7 @@ def test_current_reference_leads_by_v_times_delay(loop):
     ref = np.column_stack([v * t, np.zeros(K), np.zeros(K), np.full(K, v), np.zeros((K, 5))])
     q0 = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     runs = [Run(Kp=5.0, Kd=4.5, latency_steps=L, latency_model=m) for m in ("stamped", "current_reference")]
-    res = loop.simulate(q0, ref, runs, period=T, nu0=[v, 0.0, 0.0], trace=True)
+    res = loop.simulate(q0, ref, runs, Ts=T, nu0=[v, 0.0, 0.0], trace=True)
     e = res.trace["e"][:, -1, 0]
     assert abs(e[0]) < 1e-9
     assert e[1] == pytest.approx(v * L * T, rel=1e-6)
@@ -230,8 +232,8 @@ def test_assembly_equals_python_loop(homer, loop, run):
     ref = np.column_stack([0.3 + 0.02 * t ** 2, -0.01 * t ** 2, 0.05 * t ** 2, 0.04 * t, -0.02 * t, 0.1 * t,
                            np.full(K, 0.04), np.full(K, -0.02), np.full(K, 0.1)])
     q0 = np.r_[0.31 if run.Kp < 80 else 0.8, 0.0, 0.0, 0.3, 1.0, -0.5]
-    res = loop.simulate(q0, ref, [run], period=T, trace=True)
-    py = loop.simulate_python(q0, ref, run, period=T)
+    res = loop.simulate(q0, ref, [run], Ts=T, trace=True)
+    py = loop.simulate_python(q0, ref, run, Ts=T)
     np.testing.assert_allclose(res.trace["u"][0], py["u"], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(res.trace["e"][0], py["e"], atol=1e-12)
     np.testing.assert_array_equal(res.trace["saturated"][0], py["saturated"])
@@ -252,7 +254,7 @@ def test_drives(homer, loop):
     q0, nu0 = np.r_[0.0, 0.0, 0.3, 0.2, -0.4, 1.0], np.array([0.1, -0.05, 0.2])
     ref = np.tile(np.r_[0.01, 0.0, 0.3, nu0, np.zeros(3)], (K, 1))
     runs = [Run(Kp=5.0, Kd=4.5, drive=d) for d in ("force", "voltage", "voltage_open")]
-    res = loop.simulate(q0, ref, runs, period=T, nu0=nu0, trace=True)
+    res = loop.simulate(q0, ref, runs, Ts=T, nu0=nu0, trace=True)
     np.testing.assert_allclose(res.trace["u"][1], res.trace["u"][0], rtol=1e-12, atol=1e-9)
     qd0 = ho.manifold_velocity(q0, nu0)
     _, _, D, *_ = ho.evaluate_pieces(q0, qd0)
@@ -265,7 +267,7 @@ def test_divergence_and_workspace(loop):
     T, K = 0.04, 400
     pose = np.array([0.0, 0.0, 0.0])
     runs = [Run(Kp=5.0, Kd=4.5, latency_steps=4), Run(Kp=60.0, Kd=2.0, latency_steps=4)]
-    res = loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, period=T, workspace=0.1)
+    res = loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, Ts=T, workspace=0.1)
     assert not res.diverged[0] and res.error_max[0, 0] == pytest.approx(0.01, rel=1e-9)
     assert res.diverged[1] and (res.left_workspace[1] or res.saturation_max[1] >= 1.0)
     assert res.constraint_max.max() < 1e-12
@@ -275,8 +277,8 @@ def test_seeds_and_chunks_do_not_change_results(loop):
     T, K = 0.04, 50
     pose = np.array([0.0, 0.0, 0.0])
     runs = [Run(Kp=5.0, Kd=4.5, sigma=SIGMA, seed=(9, i), latency_steps=2) for i in range(5)]
-    a = loop.simulate(_start(pose, [0.0, 0, 0]), _rest_reference(K, pose), runs, period=T, chunk=5)
-    b = loop.simulate(_start(pose, [0.0, 0, 0]), _rest_reference(K, pose), runs[::-1], period=T, chunk=2)
+    a = loop.simulate(_start(pose, [0.0, 0, 0]), _rest_reference(K, pose), runs, Ts=T, chunk=5)
+    b = loop.simulate(_start(pose, [0.0, 0, 0]), _rest_reference(K, pose), runs[::-1], Ts=T, chunk=2)
     np.testing.assert_array_equal(a.error_max, b.error_max[::-1])
     assert len(set(np.round(a.error_max[:, 0], 15))) == 5  # different seeds, different noise
 
@@ -285,7 +287,7 @@ def test_per_run_references(loop):
     T, K = 0.04, 40
     poses = [np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0])]
     refs = np.stack([_rest_reference(K, poses[0]), _rest_reference(K, poses[1]) + np.r_[0.01, 0, 0, np.zeros(6)]])
-    res = loop.simulate(_start(poses[0], 0.0), refs, [Run(Kp=5.0, Kd=4.5)] * 2, period=T)
+    res = loop.simulate(_start(poses[0], 0.0), refs, [Run(Kp=5.0, Kd=4.5)] * 2, Ts=T)
     assert res.error_max[0, 0] == 0.0 and res.error_max[1, 0] == pytest.approx(0.01)
 
 
@@ -295,20 +297,20 @@ def test_c_backend_equals_sx(homer, loop, tmp_path):
     pose = np.array([0.3, -0.2, 0.4])
     runs = [Run(Kp=5.0, Kd=4.5, sigma=SIGMA, seed=1, latency_steps=3, latency_model=m, drive=d)
             for m, d in (("stamped", "force"), ("all_late", "voltage"))]
-    a = loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, period=T, trace=True)
-    b = c_loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, period=T, trace=True)
+    a = loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, Ts=T, trace=True)
+    b = c_loop.simulate(_start(pose, [0.01, 0, 0]), _rest_reference(K, pose), runs, Ts=T, trace=True)
     np.testing.assert_allclose(a.trace["u"], b.trace["u"], rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(a.final, b.final, rtol=1e-10, atol=1e-12)
     assert b.compile_info["path"].endswith(".so")
 
 
-def test_compile_function_caches(tmp_path):
+def test_compile_c_caches(tmp_path):
     import casadi as ca
 
     x = ca.SX.sym("x", 2)
     f = ca.Function("sq_test", [x], [ca.vertcat(x[0] * x[1], ca.sin(x[0]))])
-    g, info = compile_function(f, tmp_path)
-    g2, info2 = compile_function(f, tmp_path)
+    g, info = compile_c(f, tmp_path)
+    g2, info2 = compile_c(f, tmp_path)
     assert not info["cached"] and info2["cached"] and info["path"] == info2["path"]
     np.testing.assert_allclose(np.asarray(g([0.3, 2.0])).ravel(), [0.6, np.sin(0.3)], rtol=1e-15)
 
@@ -318,32 +320,31 @@ def test_bad_inputs(homer, loop):
     ref = _rest_reference(10, (0.0, 0.0, 0.0))
     q0 = np.zeros(6)
     with pytest.raises(ValueError, match="reference"):
-        loop.simulate(q0, ref[:, :8], [Run(Kp=1, Kd=1)], period=0.04)
+        loop.simulate(q0, ref[:, :8], [Run(Kp=1, Kd=1)], Ts=0.04)
     bad = ref.copy()
     bad[3, 2] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        loop.simulate(q0, bad, [Run(Kp=1, Kd=1)], period=0.04)
+        loop.simulate(q0, bad, [Run(Kp=1, Kd=1)], Ts=0.04)
     with pytest.raises(ValueError, match="max_latency_steps"):
-        loop.simulate(q0, ref, [Run(Kp=1, Kd=1, latency_steps=9)], period=0.04)
+        loop.simulate(q0, ref, [Run(Kp=1, Kd=1, latency_steps=9)], Ts=0.04)
     with pytest.raises(ValueError, match="latency_model"):
         Run(Kp=1, Kd=1, latency_model="late")
     with pytest.raises(ValueError, match="drive"):
         Run(Kp=1, Kd=1, drive="torque")
     with pytest.raises(ValueError, match="Kp"):
-        loop.simulate(q0, ref, [Run(Kp=[1, 2], Kd=1)], period=0.04)
-    with pytest.raises(ValueError, match="period"):
-        loop.simulate(q0, ref, [Run(Kp=1, Kd=1)], period=-1.0)
+        loop.simulate(q0, ref, [Run(Kp=[1, 2], Kd=1)], Ts=0.04)
+    with pytest.raises(ValueError, match="Ts"):
+        loop.simulate(q0, ref, [Run(Kp=1, Kd=1)], Ts=-1.0)
     with pytest.raises(ValueError, match="q0"):
-        loop.simulate(np.zeros(5), ref, [Run(Kp=1, Kd=1)], period=0.04)
+        loop.simulate(np.zeros(5), ref, [Run(Kp=1, Kd=1)], Ts=0.04)
     with pytest.raises(ValueError, match="law='pd'"):
-        ClosedLoop(homer, law="pd", backend="sx").simulate(q0, ref, [Run(Kp=1, Kd=1, Ki=1)], period=0.04)
+        ClosedLoop(homer, law="pd", backend="sx").simulate(q0, ref, [Run(Kp=1, Kd=1, Ki=1)], Ts=0.04)
     with pytest.raises(ValueError, match="law"):
         ClosedLoop(homer, law="lqr", backend="sx")
 
 
 def test_long_horizons_nest_the_mapaccum(loop):
     """Horizons beyond one chunk (and a remainder) give the step-by-step result."""
-    from runtime.simulate import CHUNK
 
     T, K = 0.04, 2 * CHUNK + 37
     t = T * np.arange(K)
@@ -351,8 +352,8 @@ def test_long_horizons_nest_the_mapaccum(loop):
                            np.zeros((K, 3))])
     run = Run(Kp=5.0, Kd=4.5, Ki=0.01, latency_steps=2, sigma=SIGMA, seed=5)
     q0 = np.r_[0.005, 0.0, 0.0, 0.2, 0.4, -0.3]
-    res = loop.simulate(q0, ref, [run], period=T, trace=True)
-    py = loop.simulate_python(q0, ref, run, period=T)
+    res = loop.simulate(q0, ref, [run], Ts=T, trace=True)
+    py = loop.simulate_python(q0, ref, run, Ts=T)
     assert res.trace["e"].shape == (1, K, 3)
     np.testing.assert_allclose(res.trace["e"][0], py["e"], atol=1e-12)
     np.testing.assert_allclose(res.final[0, :9], py["z_final"], atol=1e-12)
@@ -365,21 +366,20 @@ def test_executor_runs_chunks(loop):
     T, K = 0.04, 30
     runs = [Run(Kp=5.0, Kd=4.5, sigma=SIGMA, seed=i) for i in range(4)]
     ref = _rest_reference(K, POSE)
-    a = loop.simulate(_start(POSE, 0.0), ref, runs, period=T)
+    a = loop.simulate(_start(POSE, 0.0), ref, runs, Ts=T)
     with ThreadPoolExecutor(2) as ex:
-        b = loop.simulate(_start(POSE, 0.0), ref, runs, period=T, chunk=1, executor=ex)
+        b = loop.simulate(_start(POSE, 0.0), ref, runs, Ts=T, chunk=1, executor=ex)
     np.testing.assert_array_equal(a.error_max, b.error_max)
 
 
 def test_nested_mapaccum_equals_flat(homer):
-    from runtime.simulate import CHUNK, _mapaccum
 
     step = ConstrainedPlant(homer).step_function(0.04, 1)
     K = 2 * CHUNK + 5
     rng = np.random.default_rng(1)
     z0, U = np.r_[0.0, 0.0, 0.2, 0.5, -0.3, 1.1, 0.1, 0.0, 0.2], rng.normal(scale=5.0, size=(6, K))
     P = np.repeat(homer.params[:, None], K, axis=1)
-    flat, nested = step.mapaccum("flat", K)(z0, U, P), _mapaccum(step, K)(z0, U, P)
+    flat, nested = step.mapaccum("flat", K)(z0, U, P), mapaccum_nested(step, K)(z0, U, P)
     for a, b in zip(flat, nested):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -389,7 +389,7 @@ def test_one_hour_run_keeps_the_constraints(homer, tmp_path):
     plant = ConstrainedPlant(homer)
     z0 = np.r_[0.0, 0.0, 0.2, 0.5, -0.3, 1.1, 0.05, -0.02, 0.3]
     K = 90_000
-    out = plant.rollout(z0, np.zeros((K, 6)), ASYM, period=0.04, substeps=4, backend="c", cache=tmp_path)
+    out = plant.rollout(z0, np.zeros((K, 6)), ASYM, Ts=0.04, substeps=4, backend="c", cache=tmp_path)
     assert out["t"][-1] == pytest.approx(3600.0)
     assert np.all(np.isfinite(out["z"])) and np.max(out["residual"]) < 1e-9
     E = out["energy"]

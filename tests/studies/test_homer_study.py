@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.simulate import Results, Run
+from runtime.closed_loop import Results, Run
 from runtime.studies import homer as H
 from runtime.studies.homer import setup as HS
 
@@ -62,7 +62,7 @@ def test_proportional_loop_is_a_sampled_double_integrator(study):
     q0 = np.r_[pose + [0.005, 0.0, 0.0], np.pi, np.pi, np.pi]  # casters trailing the correction (-x)
     ref = np.tile(np.r_[pose, np.zeros(6)], (K, 1))
     gains = (20.0, 60.0)
-    res = study.loop.simulate(q0, ref, [Run(Kp=g, Kd=0.0) for g in gains], period=T, trace=True, workspace=1.0)
+    res = study.loop.simulate(q0, ref, [Run(Kp=g, Kd=0.0) for g in gains], Ts=T, trace=True, workspace=1.0)
     for i, g in enumerate(gains):
         rate = H.growth_rate(res.trace["t"], res.trace["e"][i, :, 0])
         assert rate == pytest.approx(math.log1p(g * T * T / 2) / (2 * T), rel=0.02)

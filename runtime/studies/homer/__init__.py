@@ -16,7 +16,7 @@ Parts (``python -m runtime report homer [--quick] [--only PART]``):
                 0.75, acceleration truncated consistently (default) or naively (as the thesis).
 ``ekf``         :mod:`runtime.studies.homer.ekf`: the EKF against late, time-stamped measurements.
 
-All numerics are :mod:`runtime.simulate` (one compiled closed-loop period, mapaccum over the
+All numerics are :mod:`runtime.closed_loop` (one compiled closed-loop period, mapaccum over the
 horizon, map over runs), :mod:`runtime.trajectories` and :mod:`runtime.control`; this package
 sets up the thesis' cases and reads the results. Choices not fixed by the thesis are listed in
 :data:`ASSUMPTIONS` and in the report.

@@ -52,7 +52,9 @@ import numpy as np
 import scipy.optimize
 
 from runtime import ekf as E
+from runtime.casadi_tools import BufferedFunction, make_function
 from runtime.model import GeneratedModel, load
+from runtime.plant import reduced_state_dynamics, rk4
 from runtime.report import DIFFERS, REPRODUCED, Entry, new_figure
 from runtime.trajectories import circle
 
@@ -116,10 +118,10 @@ class ModelPieces:
     sx: GeneratedModel
     p: np.ndarray
     f: ca.Function
-    speeds: E.CompiledFunction
-    plant_step: E.CompiledFunction
+    speeds: BufferedFunction
+    plant_step: BufferedFunction
     wheel_rates: ca.Function
-    wheel_fast: E.CompiledFunction
+    wheel_fast: BufferedFunction
 
 
 def model_pieces(params: Mapping[str, float] | np.ndarray | None = None) -> ModelPieces:
@@ -127,20 +129,14 @@ def model_pieces(params: Mapping[str, float] | np.ndarray | None = None) -> Mode
     (speeds from the state, one RK4 plant step with an acceleration disturbance, wheel rates)."""
     sx = load("homer", backend="casadi")
     p = sx.param_vector(params)
-    f, speeds = E.reduced_state_dynamics(sx.forward_dynamics.casadi, sx.constraint_matrix.casadi, p,
-                                         [0, 1, 2])
+    f, speeds = reduced_state_dynamics(sx.forward_dynamics.casadi, sx.constraint_matrix.casadi, p, [0, 1, 2])
     x, u, w, h = ca.SX.sym("x", 9), ca.SX.sym("u", 6), ca.SX.sym("w", 3), ca.SX.sym("h")
-    rate = lambda z: f(z, u) + ca.vertcat(ca.SX.zeros(6), w)
-    k1 = rate(x)
-    k2 = rate(x + h / 2 * k1)
-    k3 = rate(x + h / 2 * k2)
-    k4 = rate(x + h * k3)
-    step = E.compile_function("plant_rk4", [x, u, w, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    step = make_function("plant_rk4", [x, u, w, h], [rk4(lambda z: f(z, u) + ca.vertcat(ca.SX.zeros(6), w), x, h)])
     D = sx.input_matrix.casadi(x[:6], p)
     r = p[sx.param_names.index("r")]
     wheel = ca.Function("wheel_rates", [x], [D.T @ speeds(x) / r])  # wheel spin rates, u order
-    return ModelPieces(load("homer"), sx, p, f, E.CompiledFunction(speeds), E.CompiledFunction(step),
-                       wheel, E.CompiledFunction(wheel))
+    return ModelPieces(load("homer"), sx, p, f, BufferedFunction(speeds), BufferedFunction(step),
+                       wheel, BufferedFunction(wheel))
 
 
 def build_filter(sensing: Sensing = Sensing(), params: Mapping[str, float] | np.ndarray | None = None, *,
@@ -175,7 +171,7 @@ def aligned_casters(q1: np.ndarray, motion: np.ndarray, p: np.ndarray, names: li
     return np.arctan2(vy, vx) - q1[2]
 
 
-def zero_jerk_psd_for_lag(T: float, sigma: float, freq_hz: float | None = None,
+def zero_jerk_psd_for_lag(Ts: float, sigma: float, freq_hz: float | None = None,
                           phase_deg: float | None = None) -> float:
     """Jerk PSD for which the zero-jerk velocity estimate lags an ideal differentiator by
     ``phase_deg`` at ``freq_hz`` (defaults ``ZJ_PHASE_DEG``, ``ZJ_FREQ_HZ``); the lag falls
@@ -184,7 +180,7 @@ def zero_jerk_psd_for_lag(T: float, sigma: float, freq_hz: float | None = None,
     phase_deg = ZJ_PHASE_DEG if phase_deg is None else phase_deg
 
     def gap(log_q: float) -> float:
-        h = E.ZeroJerkFilter(T, math.exp(log_q), sigma).frequency_response([w])[0, 1, 0]
+        h = E.ZeroJerkFilter(Ts, math.exp(log_q), sigma).frequency_response([w])[0, 1, 0]
         return math.degrees(-np.angle(h / (1j * w))) - phase_deg
 
     return math.exp(scipy.optimize.brentq(gap, math.log(1e-8), math.log(1e8), xtol=1e-10))

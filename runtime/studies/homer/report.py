@@ -11,7 +11,7 @@ import numpy as np
 
 from runtime import trajectories as tr
 from runtime.control import ziegler_nichols
-from runtime.simulate import Run
+from runtime.closed_loop import Run
 
 from .robustness import (
     Combination,
@@ -94,7 +94,7 @@ class _Builder:
         """The same loop step by step in Python on a part of one run, scaled."""
         K = len(traj.t) if not self.quick else 100
         t0 = time.perf_counter()
-        self.st.loop.simulate_python(self.st.start(traj), self.st.stack(traj)[:K], run, period=T)
+        self.st.loop.simulate_python(self.st.start(traj), self.st.stack(traj)[:K], run, Ts=T)
         per_run = (time.perf_counter() - t0) * len(traj.t) / K
         self.timing.update(python_per_run_s=round(per_run, 3), python_periods_timed=K,
                            python_3000_runs_h=round(per_run * 3000 / 3600, 2),
@@ -210,10 +210,10 @@ class _Builder:
                                np.full(K, w), -r * w * w * np.cos(ph), -r * w * w * np.sin(ph), np.zeros(K)])
         q0 = np.r_[ref[0, :3], 0.5 * np.pi, 0.5 * np.pi, 0.5 * np.pi]
         Kp, Kd = st.gains_table3(0.0)
-        res = st.loop.simulate(q0, ref, [Run(Kp=Kp, Kd=Kd, sigma=st.sigma, seed=11)], period=T,
+        res = st.loop.simulate(q0, ref, [Run(Kp=Kp, Kd=Kd, sigma=st.sigma, seed=11)], Ts=T,
                                nu0=ref[0, 3:6], workspace=WORKSPACE)
         z0 = np.r_[q0, 0.2, -0.1, 0.3]
-        coast = st.loop.plant.rollout(z0, np.zeros((K, 6)), period=T, substeps=4, backend=st.backend, cache=st.cache)
+        coast = st.loop.plant.rollout(z0, np.zeros((K, 6)), Ts=T, substeps=4, backend=st.backend, cache=st.cache)
         E = coast["energy"]
         self.timing.update(drift_hours=hour / 3600)
         self.drift = {"closed_loop_constraint_max": float(res.constraint_max[0]),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-from runtime.simulate import Results, Run
+from runtime.closed_loop import Results, Run
 
 from .setup import (
     HomerStudy,
@@ -29,13 +29,13 @@ def robustness_grid(quick: bool) -> tuple[list[Combination], int]:
     return combos, (4 if quick else 100)
 
 
-def robustness_runs(study: HomerStudy, combos: Sequence[Combination], n_runs: int, period: float = 0.04,
+def robustness_runs(study: HomerStudy, combos: Sequence[Combination], n_runs: int, Ts: float = 0.04,
                     latency_model: str = "stamped", seed: int = 0) -> list[Run]:
     """The runs of the robustness study, combination after combination."""
     runs = []
     for ic, c in enumerate(combos):
         Kp, Kd = study.gains_table3(c.latency)
-        steps = int(round(c.latency / period))
+        steps = int(round(c.latency / Ts))
         for i in range(n_runs):
             runs.append(Run(Kp=Kp, Kd=Kd, plant=study.scaled(c.mass), sigma=c.noise * study.sigma,
                             seed=(seed, ic, i), latency_steps=steps, latency_model=latency_model))

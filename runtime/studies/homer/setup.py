@@ -11,7 +11,7 @@ import numpy as np
 
 from runtime import trajectories as tr
 from runtime.model import GeneratedModel, load
-from runtime.simulate import ClosedLoop, Results, Run
+from runtime.closed_loop import ClosedLoop, Results, Run
 
 THESIS_FILE = Path(__file__).resolve().parent / "thesis.json"
 PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf")
@@ -129,9 +129,9 @@ class HomerStudy:
 
     # ---- references --------------------------------------------------------------------
     @staticmethod
-    def grid(duration: float, period: float) -> np.ndarray:
+    def grid(duration: float, Ts: float) -> np.ndarray:
         """Control instants covering the reference and the settling time at rest."""
-        return period * np.arange(int(math.ceil((duration + SETTLE) / period - 1e-9)) + 1)
+        return Ts * np.arange(int(math.ceil((duration + SETTLE) / Ts - 1e-9)) + 1)
 
     @staticmethod
     def stack(traj: tr.Trajectory) -> np.ndarray:
@@ -147,16 +147,16 @@ class HomerStudy:
         vx, vy = a[0] - a[2] * R * np.sin(ang), a[1] + a[2] * R * np.cos(ang)
         return np.r_[q1, np.arctan2(vy, vx) - q1[2]]
 
-    def circle(self, radius: float, kwc: float, period: float, horizon: float | None = None) -> tr.Trajectory:
+    def circle(self, radius: float, kwc: float, Ts: float, horizon: float | None = None) -> tr.Trajectory:
         """Circle with heading to the centre; sampled at the control instants (plus settling)."""
         T_end = tr.circle(radius, kwc, dt=1.0, limits=LIMITS).info["t_end"]
-        return tr.circle(radius, kwc, t=self.grid(horizon or T_end, period), limits=LIMITS)
+        return tr.circle(radius, kwc, t=self.grid(horizon or T_end, Ts), limits=LIMITS)
 
-    def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], period: float,
+    def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], Ts: float,
                  trace: bool = False, workspace: float = WORKSPACE) -> Results:
         """Runs on one reference (or one per run, same grid), from its start at rest."""
         trajs = [traj] if isinstance(traj, tr.Trajectory) else list(traj)
         ref = self.stack(trajs[0]) if len(trajs) == 1 else np.stack([self.stack(t) for t in trajs])
-        return self.loop.simulate(self.start(trajs[0]), ref, runs, period=period, workspace=workspace,
+        return self.loop.simulate(self.start(trajs[0]), ref, runs, Ts=Ts, workspace=workspace,
                                   saturation_time=SATURATION_TIME, trace=trace)
 

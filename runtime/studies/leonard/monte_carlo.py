@@ -9,11 +9,13 @@ from typing import Sequence
 import casadi as ca
 import numpy as np
 
-from runtime.jit import jit_options
+from runtime.casadi_tools import make_function
+from runtime.plant import rk4
 
 from .navigation import (
     Leonard,
 )
+from .plant import forward_speed_rates, speeds_of_C
 from .setup import (
     DEFAULT,
     IX,
@@ -28,14 +30,11 @@ class MonteCarlo:
     """Closed-loop Monte Carlo of the **nonlinear** generated model (Fig. 4.25).
 
     Plant: ``forward_dynamics_motor`` (the constrained KKT accelerations with the motor
-    model) plus the kinematics, integrated with RK4 substeps under a zero-order-held voltage.
-    The deviation state ``[v - V, phidot, x, y - V t, phi]`` is integrated directly (the
-    dynamics do not depend on y); ``v`` is the forward speed of the axle midpoint A (and of C)
-    along the body axis, the linear model's ``ydot`` at ``phi = 0``, and the speeds of C follow
-    from the no-side-slip constraint (eq. 21): ``xdot = v sin phi - L_A phidot cos phi``,
-    ``ydot = v cos phi + L_A phidot sin phi`` (no singularity at ``phi = +-90 deg``, so a run
-    that spins out stays finite and is counted, see :meth:`statistics`).  This is the state of
-    :func:`runtime.studies.mpc.leonard_dynamics`.
+    model) plus the kinematics in the forward-speed chart of :mod:`.plant`, integrated with
+    RK4 substeps under a zero-order-held voltage. The deviation state
+    ``[v - V, phidot, x, y - V t, phi]`` is integrated directly (the dynamics do not depend on
+    y); ``v`` is the linear model's ``ydot`` at ``phi = 0``. A run that spins out stays finite
+    and is counted, see :meth:`statistics`.
 
     Noise as the thesis models it: at the end of every period the state jumps by
     ``T Gamma_d w`` (eq. 87 at the axle A moved to C by ``T``, Section 4.1.3) with
@@ -127,21 +126,11 @@ class MonteCarlo:
             k += r * cc
         return out
 
-    @staticmethod
-    def _speeds(z: ca.SX, V: ca.SX, LA: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-        """``(xdot, ydot, phidot)`` of C from the deviation state (eq. 21)."""
-        v, phid, phi = V + z[0], z[1], z[4]
-        s, c = ca.sin(phi), ca.cos(phi)
-        return v * s - LA * phid * c, v * c + LA * phid * s, phid
-
     def _plant_rhs(self, z: ca.SX, u: ca.SX, p: ca.SX, ix: dict) -> ca.SX:
+        """Rates of the deviation state ``[v - V, phid, x, y - V t, phi]``."""
         V, LA = p[ix["V"]], p[ix["L_A"]]
-        phid, phi = z[1], z[4]
-        xd, yd, _ = self._speeds(z, V, LA)
-        qdd = self._fd(ca.vertcat(z[2], z[3], phi), ca.vertcat(xd, yd, phid), u, p)
-        # v = xd sin phi + yd cos phi, so vd = xdd sin + ydd cos + phid (xd cos - yd sin)
-        vd = qdd[0] * ca.sin(phi) + qdd[1] * ca.cos(phi) - LA * phid**2
-        return ca.vertcat(vd, qdd[2], xd, yd - V, phid)
+        vd, phidd, qd = forward_speed_rates(self._fd, z[2:5], V + z[0], z[1], u, p, LA)
+        return ca.vertcat(vd, phidd, qd[0], qd[1] - V, qd[2])
 
     def _measure(self, z: ca.SX, p: ca.SX, ix: dict, scale: ca.SX) -> ca.SX:
         V, LA, LS, R = p[ix["V"]], p[ix["L_A"]], p[ix["L_S"]], p[ix["R"]]
@@ -149,18 +138,13 @@ class MonteCarlo:
         gps = self._sensor(q, p) - ca.vertcat(0, LS)
         if self.m == 2:
             return gps
-        wheels = self._wheels(q, ca.vertcat(*self._speeds(z, V, LA)), p) - V / R
+        wheels = self._wheels(q, ca.vertcat(*speeds_of_C(V + z[0], z[1], z[4], LA)), p) - V / R
         return ca.vertcat(gps, scale * wheels)
 
     def _plant_expr(self, x: ca.SX, du: ca.SX, w: ca.SX, d: dict) -> ca.SX:
         """RK4 over one period under ``u0 + du``, then the eq. 87 jump ``Gd w``."""
         ix, u, h = self.study._ix, d["u0"] + du, self.case.Ts / self.n_sub
-        for _ in range(self.n_sub):   # RK4 (unrolled into the SX graph)
-            k1 = self._plant_rhs(x, u, d["p"], ix)
-            k2 = self._plant_rhs(x + h / 2 * k1, u, d["p"], ix)
-            k3 = self._plant_rhs(x + h / 2 * k2, u, d["p"], ix)
-            k4 = self._plant_rhs(x + h * k3, u, d["p"], ix)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4(lambda z: self._plant_rhs(z, u, d["p"], ix), x, h, self.n_sub)  # unrolled into the graph
         return x + d["Gd"] @ w
 
     def _measure_expr(self, x: ca.SX, v: ca.SX, d: dict) -> ca.SX:
@@ -207,13 +191,8 @@ class MonteCarlo:
             xh_next = d["Phi"] @ xf + d["Gamma"] @ du
         else:
             xh_next = d["Phi"] @ xh + d["Gamma"] @ du + d["L"] @ innov
-        args, outs = [z, e, cfg], [ca.vertcat(self._plant_expr(x, du, e[:2], d), xh_next), du]
-        if jit:
-            try:
-                return ca.Function("leonard_lqg_step", args, outs, jit_options())
-            except RuntimeError:   # no working C compiler: keep the virtual machine
-                pass
-        return ca.Function("leonard_lqg_step", args, outs)
+        outs = [ca.vertcat(self._plant_expr(x, du, e[:2], d), xh_next), du]
+        return make_function("leonard_lqg_step", [z, e, cfg], outs, jit=jit, dense=False)
 
     def rollout(self, n_steps: int, n_runs: int) -> ca.Function:
         """``(z0 (10, runs), E (2+m, steps*runs), CFG (nc, runs)) -> (Z, U)`` in one call."""

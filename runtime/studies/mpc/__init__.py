@@ -88,13 +88,12 @@ from .setup import (
                     LEONARD_Q,
                     LEONARD_R,
                     LEONARD_TS,
-                    LoopResult,
                     Reference,
 )
 
 __all__ = [
     "LEONARD_TS", "LEONARD_LIMIT", "LEONARD_Q", "LEONARD_R", "HOMER_TS", "HOMER_GAINS",
-    "Reference", "LoopResult", "leonard_dynamics", "leonard_linear", "leonard_nominal_voltage",
+    "Reference", "leonard_dynamics", "leonard_linear", "leonard_nominal_voltage",
     "leonard_reference", "leonard_mpc", "leonard_loop", "leonard_noise_input",
     "leonard_lqg_design", "leonard_lqg_monte_carlo",
     "cross_track", "HomerFunctions", "homer_functions", "homer_reference", "homer_mpc",

@@ -10,9 +10,10 @@ import casadi as ca
 import numpy as np
 
 from runtime import trajectories as tr
+from runtime.closed_loop import ClosedLoopRun
 from runtime.model import GeneratedModel
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
-from runtime.simulate import ConstrainedPlant
+from runtime.plant import ConstrainedPlant, rk4
 from runtime.studies.homer.setup import LIMITS
 
 from .setup import (
@@ -21,7 +22,6 @@ from .setup import (
     HOMER_R,
     HOMER_SUBSTEPS,
     HOMER_TS,
-    LoopResult,
     Reference,
     _mpc_stats,
     _timing,
@@ -111,14 +111,9 @@ def homer_reference(model: GeneratedModel, traj: tr.Trajectory, hf: HomerFunctio
     theta = np.zeros((T, 3))
     theta[0] = theta0
     for k in range(T - 1):  # RK4 of the caster angles driven by the reference
-        a = (full.q1[k], full.q1d[k])
-        m = (half.q1[k], half.q1d[k])
-        b = (full.q1[k + 1], full.q1d[k + 1])
-        k1 = th_rate(a[0], theta[k], a[1])
-        k2 = th_rate(m[0], theta[k] + Ts / 2 * k1, m[1])
-        k3 = th_rate(m[0], theta[k] + Ts / 2 * k2, m[1])
-        k4 = th_rate(b[0], theta[k] + Ts * k3, b[1])
-        theta[k + 1] = theta[k] + Ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        at = {0.0: (full.q1[k], full.q1d[k]), Ts / 2: (half.q1[k], half.q1d[k]),
+              Ts: (full.q1[k + 1], full.q1d[k + 1])}  # the reference at the RK4 nodes
+        theta[k + 1] = rk4(lambda s, th: th_rate(at[s][0], th, at[s][1]), theta[k], Ts, t=0.0)
     X = np.column_stack([full.q1, theta, full.q1d])
     qd = np.asarray(qdf.map(T)(X.T)).T
     z3 = np.zeros((T, 3))
@@ -142,7 +137,7 @@ def homer_mpc(hf: HomerFunctions, horizon: int = 25, Ts: float = HOMER_TS, jit: 
 def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFunctions,
                controller: Literal["mpc", "pd"] = "mpc", horizon: int = 25,
                mpc: LTVMPC | None = None, gains: tuple[float, float] = HOMER_GAINS,
-               ) -> LoopResult:
+               ) -> ClosedLoopRun:
     """Closed loop on the full 12-state plant; forces through the generated limiter.
 
     Parameters
@@ -161,7 +156,7 @@ def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFun
 
     Returns
     -------
-    LoopResult
+    ClosedLoopRun
         ``metrics``: ``max_pos_error_m``, ``max_heading_error_rad``, ``max_abs_voltage_V``
         (generated motor model at every sample, applied forces), ``commanded_max_voltage_V``
         (before the limiter), ``max_voltage_excess_V`` (commanded beyond ``V_max``),
@@ -234,7 +229,7 @@ def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFun
     if controller == "mpc":
         met["wrapper_drift"] = wrap_drift
         met.update(_mpc_stats(mpc))
-    return LoopResult(ref.t[: n_steps + 1], X, U, times, status, fb, met,
+    return ClosedLoopRun(ref.t[: n_steps + 1], X, U, times, status, fb, met,
                       {"voltage": volt, "pos_error": pos_err, "heading_error": head_err,
                        "drift": drift})
 

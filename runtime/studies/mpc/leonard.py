@@ -10,9 +10,11 @@ import numpy as np
 
 from runtime import lti
 from runtime.control import dlqr, lqg_covariance
+from runtime.closed_loop import ClosedLoopRun
 from runtime.model import GeneratedModel
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
 from runtime.studies.leonard import SIGMA_THETA, Case, Leonard, MonteCarlo
+from runtime.studies.leonard.plant import forward_speed_rates
 
 from .setup import (
     LEONARD_LIMIT,
@@ -20,7 +22,6 @@ from .setup import (
     LEONARD_R,
     LEONARD_STATES,
     LEONARD_TS,
-    LoopResult,
     Reference,
     _mpc_stats,
     _timing,
@@ -51,12 +52,8 @@ def leonard_dynamics(model: GeneratedModel, p=None) -> ca.Function:
     LA = float(pv[model.param_names.index("L_A")])
     fd = model.function("forward_dynamics_motor").sx
     z, u = ca.SX.sym("z", 5), ca.SX.sym("u", 2)
-    v, phid, phi = z[0], z[1], z[4]
-    s, c = ca.sin(phi), ca.cos(phi)
-    qd = ca.vertcat(v * s - LA * phid * c, v * c + LA * phid * s, phid)
-    qdd = fd(z[2:5], qd, u, pv)
-    vd = qdd[0] * s + qdd[1] * c - LA * phid**2
-    return ca.Function("leonard_z", [z, u], [ca.vertcat(vd, qdd[2], qd)], ["z", "u"], ["zdot"])
+    vd, phidd, qd = forward_speed_rates(fd, z[2:5], z[0], z[1], u, pv, LA)
+    return ca.Function("leonard_z", [z, u], [ca.vertcat(vd, phidd, qd)], ["z", "u"], ["zdot"])
 
 
 def leonard_linear(model: GeneratedModel, Ts: float = LEONARD_TS, p=None):
@@ -175,7 +172,7 @@ def _leonard_plant(model: GeneratedModel, Ts: float, p, substeps: int = 10) -> C
 
 def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
                  controller: Literal["mpc", "lqr"] = "mpc", z0: np.ndarray | None = None,
-                 horizon: int = 20, p=None, mpc: LTVMPC | None = None) -> LoopResult:
+                 horizon: int = 20, p=None, mpc: LTVMPC | None = None) -> ClosedLoopRun:
     """Noise-free closed loop on the nonlinear generated plant (RK4, 10 substeps).
 
     Parameters
@@ -196,7 +193,7 @@ def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
 
     Returns
     -------
-    LoopResult
+    ClosedLoopRun
         ``metrics``: ``max_abs_cross_track_m``, ``rms_cross_track_m``,
         ``final_abs_cross_track_m`` (last 10 steps), ``max_abs_correction_V``,
         ``limit_active_steps``, timing and (MPC) solver counters.
@@ -243,7 +240,7 @@ def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
            "nominal_voltage_V": float(u0[0]), **_timing(times)}
     if controller == "mpc":
         met.update(_mpc_stats(mpc))
-    return LoopResult(ref.t[: n_steps + 1], Z, U, times, status, fb, met, {"cross_track": e})
+    return ClosedLoopRun(ref.t[: n_steps + 1], Z, U, times, status, fb, met, {"cross_track": e})
 
 
 def _leonard_study(model: GeneratedModel, encoders: bool, Ts: float = LEONARD_TS,

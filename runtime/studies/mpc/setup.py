@@ -1,4 +1,5 @@
-"""MPC study setup: periods, weights, limits, the reference and loop result types."""
+"""MPC study setup: periods, weights, limits and the reference type (loops return
+:class:`runtime.closed_loop.ClosedLoopRun`)."""
 
 from __future__ import annotations
 
@@ -41,38 +42,6 @@ class Reference:
     x: np.ndarray
     u: np.ndarray
     info: dict = field(default_factory=dict)
-
-
-@dataclass
-class LoopResult:
-    """One closed loop.
-
-    Attributes
-    ----------
-    t : ndarray, shape (T + 1,)
-    x : ndarray, shape (T + 1, nx)
-        Controller state (Leonard ``z``; HOMER ``[q, nu]``).
-    u : ndarray, shape (T, nu)
-        Applied inputs.
-    step_time : ndarray, shape (T,)
-        Controller wall time per step, seconds (MPC: the whole :meth:`LTVMPC.step`).
-    status : list of str
-        Solver status per step (``"LQR"``/``"PD"`` for the other laws).
-    fallback : ndarray of bool, shape (T,)
-    metrics : dict
-        Scalar results (see the loop functions).
-    extra : dict
-        Further arrays (voltages, drift, errors).
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    u: np.ndarray
-    step_time: np.ndarray
-    status: list
-    fallback: np.ndarray
-    metrics: dict = field(default_factory=dict)
-    extra: dict = field(default_factory=dict)
 
 
 def _timing(times: np.ndarray) -> dict:

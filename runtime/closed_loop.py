@@ -18,7 +18,7 @@ still measured and reported). One controller period is one CasADi SX function:
 
 That step is iterated with ``mapaccum`` over the horizon and mapped over Monte Carlo runs; with
 ``backend='c'`` it is generated as C, compiled with ``gcc -O2`` once into a cache folder keyed by
-the hash of its source (:func:`compile_function`) and called through ``casadi.external``: no
+the hash of its source (:func:`runtime.casadi_tools.compile_c`) and called through ``casadi.external``: no
 Python runs per time step. Everything that varies between runs (plant and controller
 parameters, gains, noise level, period, latency, latency model, drive) is an input of that one
 compiled function, so a whole study compiles once.
@@ -38,16 +38,13 @@ the partition law with the tracked coordinates first and independent speeds equa
 rates, and optionally ``limit_forces`` and ``motor_voltage`` (affine in the input).
 :meth:`ClosedLoop.simulate_python` is the same loop step by step in Python (the benchmark's
 comparison and the tests' oracle for the assembly).
+
+:class:`ClosedLoopRun` is the result type of every closed-loop runner that records one run's
+trajectory (MPC, LQR and PD loops, the EKF-fed loop of a study).
 """
 
 from __future__ import annotations
 
-import hashlib
-import math
-import os
-import shutil
-import subprocess
-import tempfile
 import time
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
@@ -57,252 +54,51 @@ from typing import Literal, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from runtime.casadi_tools import compile_c, mapaccum_nested
 from runtime.model import GeneratedModel, ParamsLike
+from runtime.plant import ConstrainedPlant
+from runtime.validation import as_gain, as_samples, as_vector, period as check_period, positive
 
-__all__ = [
-    "compile_function", "cache_folder", "ConstrainedPlant", "Run", "Results", "ClosedLoop",
-    "LATENCY_MODELS", "DRIVES",
-]
+__all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES"]
 
 LATENCY_MODELS = ("stamped", "current_reference", "all_late")
-CHUNK = 128  # periods per inner mapaccum of long horizons
 DRIVES = ("force", "voltage", "voltage_open")
 Backend = Literal["c", "sx"]
 
 
-# =========================================================================== compilation
-def cache_folder(path: Path | str | None = None) -> Path:
-    """Folder for compiled functions: ``path``, ``$EOMC_CACHE`` or ``~/.cache/eomc/sim``.
-
-    Falls back to a folder in the system's temp directory when the home cache is not writable.
-    """
-    if path is not None:
-        folder = Path(path)
-    elif os.environ.get("EOMC_CACHE"):
-        folder = Path(os.environ["EOMC_CACHE"])
-    else:
-        folder = Path.home() / ".cache" / "eomc" / "sim"
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".probe{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError:
-        folder = Path(tempfile.gettempdir()) / "eomc-sim-cache"
-        folder.mkdir(parents=True, exist_ok=True)
-    return folder
-
-
-def compile_function(f: ca.Function, cache: Path | str | None = None,
-                     flags: Sequence[str] = ("-O2",), compiler: str = "gcc") -> tuple[ca.Function, dict]:
-    """``f`` generated as C, compiled into a shared library (cached by hash) and loaded.
-
-    Parameters
-    ----------
-    f : casadi.Function
-        Any function CasADi can generate code for (SX functions, maps of them, ...).
-    cache : path, optional
-        Cache folder (default :func:`cache_folder`).
-    flags : sequence of str
-        Compiler flags (``-shared -fPIC`` and ``-lm`` are added).
-    compiler : str
-        C compiler executable.
-
-    Returns
-    -------
-    (casadi.Function, dict)
-        The ``casadi.external`` and facts: ``path``, ``cached`` (bool), ``seconds`` spent
-        generating and compiling, ``source_bytes``.
-
-    Raises
-    ------
-    RuntimeError
-        When the compiler is missing or fails (its message is included).
-    """
-    t0 = time.perf_counter()
-    name = f.name()
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(f)
-    source = gen.dump()
-    key = hashlib.sha256("\0".join([source, " ".join(flags), compiler, ca.__version__]).encode()).hexdigest()[:20]
-    folder = cache_folder(cache)
-    lib = folder / f"{name}_{key}.so"
-    cached = lib.exists()
-    if not cached:
-        _build(source, lib, flags, compiler)
-    ext = ca.external(name, str(lib))
-    return ext, {"path": str(lib), "cached": cached, "seconds": time.perf_counter() - t0,
-                 "source_bytes": len(source)}
-
-
-def _build(source: str, lib: Path, flags: Sequence[str], compiler: str) -> None:
-    """Compile ``source`` into ``lib`` atomically (a concurrent build of the same key is harmless)."""
-    if shutil.which(compiler) is None:
-        raise RuntimeError(f"compile_function: C compiler {compiler!r} not found; use backend='sx'")
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        src, out = Path(tmp) / "f.c", Path(tmp) / lib.name
-        src.write_text(source)
-        cmd = [compiler, *flags, "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"compile_function: {' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
-        os.replace(out, lib)
-
-
-# =========================================================================== the plant
-def full_speeds(A, nu, independent: Sequence[int], dependent: Sequence[int]):
-    """All speeds ``qd`` from the independent ones ``nu``: ``A qd = 0`` solved for the rest.
-
-    ``A`` is the constraint matrix evaluated at the configuration (SX or MX). This is the
-    one place the dependent speeds are recovered; plant, EKF and MPC models all use it.
-    """
-    n = len(independent) + len(dependent)
-    qd = [None] * n
-    for j, i in enumerate(independent):
-        qd[i] = nu[j]
-    if dependent:
-        w = -ca.solve(A[:, list(dependent)], A[:, list(independent)] @ nu)
-        for j, i in enumerate(dependent):
-            qd[i] = w[j]
-    return ca.vertcat(*qd)
-
-
-class ConstrainedPlant:
-    """Constrained dynamics in the state ``z = [q; nu]`` (independent speeds).
-
-    Parameters
-    ----------
-    model : GeneratedModel
-        Needs ``forward_dynamics`` and, when the manifest lists constraints,
-        ``constraint_matrix``. Independent speeds are named ``<coordinate>_d``.
+# =========================================================================== the result of a run
+@dataclass
+class ClosedLoopRun:
+    """One closed-loop run, whatever ran it (MPC, LQR, PD, an EKF-fed law, ...).
 
     Attributes
     ----------
-    n_q, n_nu, n_u, n_p : int
-        Sizes of ``q``, ``nu``, the input and the parameter vector.
-    independent, dependent : list of int
-        Indices in ``q`` of the coordinates whose rates are / are not independent.
+    t : (K + 1,) ndarray
+        Sample times of ``x``.
+    x : (K + 1, nx) ndarray
+        State at ``t`` (the runner's state: the controller's model state, or the plant's).
+    u : (K, nu) ndarray
+        Input applied over ``[t_k, t_{k+1})``.
+    step_time : (K,) ndarray
+        Controller wall time per step, seconds (empty when the runner does not time it).
+    status : list of str
+        Controller status per step (solver status names; the law's name for fixed laws).
+    fallback : (K,) ndarray of bool
+        Steps whose input came from a fallback rather than the controller's solution.
+    metrics : dict
+        Scalar results of the run, named by the runner.
+    extra : dict
+        Further per-step data of the runner (arrays named in its docstring).
     """
 
-    def __init__(self, model: GeneratedModel) -> None:
-        man = model.manifest
-        self.model = model
-        coords = list(man["coordinates"])
-        speeds = list(man.get("independent_speeds") or [c + "_d" for c in coords])
-        try:
-            self.independent = [coords.index(s[:-2]) for s in speeds if s.endswith("_d")]
-        except ValueError:
-            self.independent = []
-        if len(self.independent) != len(speeds):
-            raise ValueError(f"{model.name}: independent speeds {speeds} are not '<coordinate>_d' of {coords}")
-        self.dependent = [i for i in range(len(coords)) if i not in self.independent]
-        self.n_q, self.n_nu = len(coords), len(speeds)
-        self.n_p = len(model.params)
-        self._fd = model.function("forward_dynamics").sx
-        self.n_u = self._fd.size1_in(2)
-        n_c = len(man.get("constraints", []))
-        if n_c != len(self.dependent):
-            raise ValueError(f"{model.name}: {n_c} constraints but {len(self.dependent)} dependent speeds; "
-                             f"the speeds cannot be recovered from A(q) qd = 0")
-        self._A = model.function("constraint_matrix").sx if n_c else None
-        self._ke = model.function("kinetic_energy").sx if "kinetic_energy" in model.functions else None
-        self._speeds_f: ca.Function | None = None
-
-    @property
-    def n_z(self) -> int:
-        """Size of the integrated state ``[q; nu]``."""
-        return self.n_q + self.n_nu
-
-    def speeds(self, q, nu, p):
-        """All speeds ``qd`` from the independent ones: ``A(q) qd = 0`` solved for the rest."""
-        A = self._A(q, p) if self._A is not None else None
-        return full_speeds(A, nu, self.independent, self.dependent)
-
-    def speeds_function(self) -> ca.Function:
-        """:meth:`speeds` as a function ``(q, nu, p) -> qd``."""
-        if self._speeds_f is None:
-            q, nu, p = ca.SX.sym("q", self.n_q), ca.SX.sym("nu", self.n_nu), ca.SX.sym("p", self.n_p)
-            self._speeds_f = ca.Function("speeds", [q, nu, p], [self.speeds(q, nu, p)])
-        return self._speeds_f
-
-    def rhs(self, z, u, p):
-        """``dz/dt = [qd; nu_dot]`` from the constrained accelerations."""
-        q, nu = z[:self.n_q], z[self.n_q:]
-        qd = self.speeds(q, nu, p)
-        qdd = self._fd(q, qd, u, p)
-        return ca.vertcat(qd, qdd[self.independent])
-
-    def rk4(self, z, u, p, h: float, n: int):
-        """``n`` classical RK4 steps of size ``h`` with the input held."""
-        for _ in range(n):
-            k1 = self.rhs(z, u, p)
-            k2 = self.rhs(z + h / 2 * k1, u, p)
-            k3 = self.rhs(z + h / 2 * k2, u, p)
-            k4 = self.rhs(z + h * k3, u, p)
-            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return z
-
-    def residual(self, z, p):
-        """``max |A(q) qd|`` at the state (exactly 0 without constraints)."""
-        if self._A is None:
-            return ca.SX(0)
-        q, nu = z[:self.n_q], z[self.n_q:]
-        return ca.norm_inf(self._A(q, p) @ self.speeds(q, nu, p))
-
-    def step_function(self, period: float, substeps: int = 4) -> ca.Function:
-        """``(z, u, p) -> (z_next, [residual(z_next), kinetic energy(z_next)])`` over one period."""
-        _check_period(period, substeps)
-        z, u, p = ca.SX.sym("z", self.n_z), ca.SX.sym("u", self.n_u), ca.SX.sym("p", self.n_p)
-        zn = self.rk4(z, u, p, period / substeps, substeps)
-        qn, nun = zn[:self.n_q], zn[self.n_q:]
-        energy = self._ke(qn, self.speeds(qn, nun, p), p) if self._ke is not None else ca.SX(np.nan)
-        return ca.Function("plant_step", [z, u, p], [zn, ca.vertcat(self.residual(zn, p), energy)],
-                           ["z", "u", "p"], ["z_next", "monitor"])
-
-    def rollout(self, z0, inputs, p: ParamsLike = None, *, period: float, substeps: int = 4,
-                backend: Backend = "sx", cache: Path | str | None = None) -> dict:
-        """Open-loop trajectory under inputs held over each period.
-
-        Parameters
-        ----------
-        z0 : (n_z,) array_like
-            Initial ``[q; nu]``.
-        inputs : (K, n_u) array_like
-            Input of each period.
-        p : parameters (None, dict of overrides, or full vector)
-        period, substeps : float, int
-            Period and RK4 substeps per period.
-        backend : {'sx', 'c'}
-            SX virtual machine, or compiled C (cached).
-
-        Returns
-        -------
-        dict
-            ``t`` (K+1,), ``z`` (K+1, n_z), ``residual`` (K+1,) = ``|A q'|``, ``energy`` (K+1,).
-        """
-        z0 = _vector(z0, self.n_z, "rollout: z0")
-        U = _matrix(inputs, self.n_u, "rollout: inputs")
-        pv = self.model.param_vector(p)
-        step = self.step_function(period, substeps)
-        if backend == "c":
-            step, _ = compile_function(step, cache)
-        elif backend != "sx":
-            raise ValueError(f"backend must be 'c' or 'sx', got {backend!r}")
-        K = U.shape[0]
-        Z, M = _mapaccum(step, K)(z0, U.T, ca.repmat(ca.DM(pv), 1, K))
-        Z, M = np.asarray(Z).T, np.asarray(M).T
-        monitor0 = _monitor_at(self, z0, pv)
-        return {"t": period * np.arange(K + 1), "z": np.vstack([z0, Z]),
-                "residual": np.r_[monitor0[0], M[:, 0]], "energy": np.r_[monitor0[1], M[:, 1]]}
-
-
-def _monitor_at(plant: ConstrainedPlant, z: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """``[residual, energy]`` at one state (for the initial row of a rollout)."""
-    zs, ps = ca.SX.sym("z", plant.n_z), ca.SX.sym("p", plant.n_p)
-    q, nu = zs[:plant.n_q], zs[plant.n_q:]
-    energy = plant._ke(q, plant.speeds(q, nu, ps), ps) if plant._ke is not None else ca.SX(np.nan)
-    f = ca.Function("monitor", [zs, ps], [ca.vertcat(plant.residual(zs, ps), energy)])
-    return np.asarray(f(z, p)).ravel()
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    step_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    status: list = field(default_factory=list)
+    fallback: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    metrics: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
 
 
 # =========================================================================== the closed loop
@@ -436,7 +232,7 @@ class ClosedLoop:
             raise ValueError(f"backend must be 'c' or 'sx', got {backend!r}")
         if law not in ("pd", "pid"):
             raise ValueError(f"law must be 'pd' or 'pid', got {law!r}")
-        _check_period(1.0, substeps)
+        check_period(1.0, substeps)
         if int(max_latency_steps) != max_latency_steps or max_latency_steps < 0:
             raise ValueError(f"max_latency_steps must be an integer >= 0, got {max_latency_steps!r}")
         self.model, self.backend, self.cache, self.law = model, backend, cache, law
@@ -489,7 +285,7 @@ class ClosedLoop:
     def _cfg_layout(self) -> dict[str, int]:
         k, n_p = self.k, self.plant.n_p
         return {"p_plant": n_p, "p_ctrl": n_p, "Kp": k, "Ki": k, "Kd": k, "sigma": 2 * k,
-                "period": 1, "latency": 1, "current_ref": 1, "all_late": 1, "drive": 1, "workspace": 1}
+                "Ts": 1, "latency": 1, "current_ref": 1, "all_late": 1, "drive": 1, "workspace": 1}
 
     @property
     def n_x(self) -> int:
@@ -541,7 +337,7 @@ class ClosedLoop:
             ei = X["ei"]
             u = self._law(qc, qdc, ref[2 * k:], e, ed, C["Kp"], C["Kd"], pc)
         u_act, sat = self._drive(q, qd, qc, qdc, u, pp, pc, C["drive"][0])
-        h = C["period"][0] / self.substeps
+        h = C["Ts"][0] / self.substeps
         z_next = pl.rk4(z, u_act, pp, h, self.substeps)
         stats = self._statistics(X, q[:k] - ref[:k], nu - ref[k:2 * k], pl.residual(z, pp), sat,
                                  C["workspace"][0])
@@ -593,7 +389,7 @@ class ClosedLoop:
         if self._compiled is None:
             step = self.step_function()
             if self.backend == "c":
-                self._compiled, self.compile_info = compile_function(step, self.cache)
+                self._compiled, self.compile_info = compile_c(step, self.cache)
             else:
                 self._compiled, self.compile_info = step, {"seconds": 0.0, "cached": True, "path": None}
             self.compile_info["instructions"] = step.n_instructions()
@@ -615,31 +411,16 @@ class ClosedLoop:
     def _horizon(self, K: int) -> ca.Function:
         """One run over ``K`` periods: ``(x0, REF, NOISE, cfg) -> (x_K, Y)``.
 
-        Long horizons nest a mapaccum of ``CHUNK`` periods inside a mapaccum over the chunks:
-        CasADi builds a flat mapaccum in time that grows quickly with its length (3 s for
-        15000 periods here), the nested one in milliseconds, and runs it as fast.
+        Long horizons nest mapaccums (:func:`runtime.casadi_tools.mapaccum_nested`).
         """
         key = ("horizon", K)
         if key not in self._batches:
             step = self.compiled_step()
-            if K <= CHUNK:
-                self._batches[key] = _flat_horizon(step, K)
-            else:
-                m, r = divmod(K, CHUNK)
-                outer = _flat_horizon(step, CHUNK).mapaccum("chunks", m)
-                x0, cfg = ca.MX.sym("x0", step.size1_in(0)), ca.MX.sym("cfg", step.size1_in(3))
-                R, W = ca.MX.sym("ref", step.size1_in(1), K), ca.MX.sym("noise", step.size1_in(2), K)
-                Xc, Y = outer(x0, R[:, :m * CHUNK], W[:, :m * CHUNK], ca.repmat(cfg, 1, m))
-                x = Xc[:, m - 1]
-                if r:
-                    x, Yr = _flat_horizon(step, r)(x, R[:, m * CHUNK:], W[:, m * CHUNK:], cfg)
-                    Y = ca.horzcat(Y, Yr)
-                self._batches[key] = ca.Function("run", [x0, R, W, cfg], [x, Y], ["x0", "ref", "noise", "cfg"],
-                                                 ["x_final", "y"])
+            self._batches[key] = mapaccum_nested(step, K, constant=(3,), final_only=True)
         return self._batches[key]
 
     # ------------------------------------------------------------------ inputs
-    def initial_state(self, q0, reference_row, period: float, nu0=None, p: ParamsLike = None) -> np.ndarray:
+    def initial_state(self, q0, reference_row, Ts: float, nu0=None, p: ParamsLike = None) -> np.ndarray:
         """Loop state at ``t = 0`` with a delay line as if the plant had rested at ``q0`` before.
 
         Parameters
@@ -648,23 +429,23 @@ class ClosedLoop:
         reference_row : (3k,) array_like
             The reference ``[q1r, q1dr, q1ddr]`` at ``t = 0``; before it the reference is
             extrapolated at its velocity (exact for a reference that starts at rest).
-        period : float
+        Ts : float
         nu0 : (n_nu,) array_like, optional
         p : plant parameters (to compute the initial dependent speeds)
         """
         pl, k = self.plant, self.k
-        q0 = _vector(q0, pl.n_q, "initial_state: q0")
-        r0 = _vector(reference_row, 3 * k, "initial_state: reference_row")
-        nu0 = np.zeros(pl.n_nu) if nu0 is None else _vector(nu0, pl.n_nu, "initial_state: nu0")
+        q0 = as_vector("initial_state: q0", q0, pl.n_q, column=True)
+        r0 = as_vector("initial_state: reference_row", reference_row, 3 * k, column=True)
+        nu0 = np.zeros(pl.n_nu) if nu0 is None else as_vector("initial_state: nu0", nu0, pl.n_nu, column=True)
         qd0 = np.asarray(pl.speeds_function()(q0, nu0, self.model.param_vector(p))).ravel()
         taps = []
         for j in range(self.max_latency, 0, -1):  # oldest first
-            taps.append(np.r_[q0[:k], nu0, r0[:k] - j * period * r0[k:2 * k], r0[k:2 * k], q0[k:], qd0[k:]])
+            taps.append(np.r_[q0[:k], nu0, r0[:k] - j * Ts * r0[k:2 * k], r0[k:2 * k], q0[k:], qd0[k:]])
         L = self._layout()
         stats = [np.zeros(L[n]) for n in ("err", "rate", "res", "streak", "streak_max", "sat", "bad")]
         return np.concatenate([q0, nu0, np.zeros(k), *taps, *stats])
 
-    def run_constants(self, run: Run, period: float, workspace: float) -> np.ndarray:
+    def run_constants(self, run: Run, Ts: float, workspace: float) -> np.ndarray:
         """Packed per-run constants (layout of the compiled step's ``cfg``)."""
         k = self.k
         if run.latency_steps > self.max_latency:
@@ -673,17 +454,17 @@ class ClosedLoop:
             raise ValueError(f"Run.drive = {run.drive!r} needs the generated function motor_voltage")
         if self.law == "pd" and np.any(np.asarray(run.Ki) != 0):
             raise ValueError("Run.Ki is not zero but the loop was built with law='pd'")
-        gains = [_gain(getattr(run, g), k, f"Run.{g}") for g in ("Kp", "Ki", "Kd")]
-        sigma = _gain(run.sigma, 2 * k, "Run.sigma")
+        gains = [as_gain(f"Run.{g}", getattr(run, g), k) for g in ("Kp", "Ki", "Kd")]
+        sigma = as_gain("Run.sigma", run.sigma, 2 * k)
         if np.any(sigma < 0):
             raise ValueError(f"Run.sigma must be >= 0, got {sigma}")
-        flags = [period, run.latency_steps, run.latency_model == "current_reference",
+        flags = [Ts, run.latency_steps, run.latency_model == "current_reference",
                  run.latency_model == "all_late", DRIVES.index(run.drive), workspace]
         return np.concatenate([self.model.param_vector(run.plant), self.model.param_vector(run.controller),
                                *gains, sigma, np.asarray(flags, dtype=float)])
 
     # ------------------------------------------------------------------ simulate
-    def simulate(self, q0, reference, runs: Sequence[Run], *, period: float, nu0=None,
+    def simulate(self, q0, reference, runs: Sequence[Run], *, Ts: float, nu0=None,
                  workspace: float = 0.5, saturation_time: float = 1.0, trace: bool = False,
                  chunk: int = 250, executor: Executor | None = None) -> Results:
         """Simulate every run over the reference's horizon, ``K`` controller periods.
@@ -696,8 +477,8 @@ class ClosedLoop:
             ``[q1r, q1dr, q1ddr]`` at ``t_k = k T``, ``k = 0..K-1``: one for every run, or one
             per run (same horizon).
         runs : sequence of Run
-        period : float
-            Controller period T [s].
+        Ts : float
+            Controller sample period [s].
         nu0 : (n_nu,) or (R, n_nu) array_like, optional
             Initial independent speeds (default zero).
         workspace : float
@@ -716,19 +497,18 @@ class ClosedLoop:
         Results
         """
         runs = list(runs)
-        _check_period(period, 1)
+        check_period(Ts)
         for name, v in (("workspace", workspace), ("saturation_time", saturation_time)):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"simulate: {name} must be finite and > 0, got {v!r}")
+            positive(f"simulate: {name}", v)
         if not runs or int(chunk) < 1:
             raise ValueError(f"simulate: need at least one run and chunk >= 1 (got {len(runs)} runs, chunk {chunk})")
         refs = self._reference_stack(reference, len(runs))
         K, shared = refs.shape[1], refs.shape[0] == 1
         Q0 = self._per_run(q0, self.plant.n_q, len(runs), "q0")
         NU0 = self._per_run(nu0, self.plant.n_nu, len(runs), "nu0")
-        X0 = np.stack([self.initial_state(Q0[i], refs[0 if shared else i, 0], period, NU0[i], r.plant)
+        X0 = np.stack([self.initial_state(Q0[i], refs[0 if shared else i, 0], Ts, NU0[i], r.plant)
                        for i, r in enumerate(runs)], axis=1)
-        cfgs = np.stack([self.run_constants(r, period, workspace) for r in runs], axis=1)
+        cfgs = np.stack([self.run_constants(r, Ts, workspace) for r in runs], axis=1)
         self.compiled_step()
         blocks = [list(range(i, min(i + int(chunk), len(runs)))) for i in range(0, len(runs), int(chunk))]
         for b in blocks:  # build the mapped functions here, not in worker threads
@@ -740,7 +520,7 @@ class ClosedLoop:
         seconds = time.perf_counter() - t0
         final = np.vstack([o[0] for o in outs])
         Y = np.concatenate([o[1] for o in outs]) if trace else None
-        return self._results(final, Y, K, period, saturation_time, seconds)
+        return self._results(final, Y, K, Ts, saturation_time, seconds)
 
     @staticmethod
     def _per_run(v, n: int, n_runs: int, what: str) -> np.ndarray:
@@ -758,7 +538,7 @@ class ClosedLoop:
         """References as (1 or R, K, 3k), checked."""
         ref = np.asarray(reference, dtype=float)
         if ref.ndim == 2:
-            return _matrix(ref, 3 * self.k, "simulate: reference")[None]
+            return as_samples("simulate: reference", ref, 3 * self.k)[None]
         if ref.ndim != 3 or ref.shape[0] != n_runs or ref.shape[2] != 3 * self.k or ref.shape[1] < 1:
             raise ValueError(f"simulate: reference must be (K, {3 * self.k}) or ({n_runs}, K, {3 * self.k}), "
                              f"got {ref.shape}")
@@ -766,10 +546,10 @@ class ClosedLoop:
             raise ValueError("simulate: reference contains NaN or Inf")
         return ref
 
-    def _results(self, final: np.ndarray, Y: np.ndarray | None, K: int, period: float,
+    def _results(self, final: np.ndarray, Y: np.ndarray | None, K: int, Ts: float,
                  saturation_time: float, seconds: float) -> Results:
         S = self._split(final.T, self._layout())
-        streak_max = S["streak_max"][0] * period
+        streak_max = S["streak_max"][0] * Ts
         left = S["bad"][0] > 0.5
         res = Results(
             error_max=S["err"].T.copy(), rate_error_max=S["rate"].T.copy(),
@@ -779,14 +559,14 @@ class ClosedLoop:
             final=final, seconds=seconds, compile_info=dict(self.compile_info))
         if Y is not None:
             k, n_u = self.k, self.plant.n_u
-            res.trace = {"t": period * np.arange(K), "e": Y[:, :, :k], "ed": Y[:, :, k:2 * k],
+            res.trace = {"t": Ts * np.arange(K), "e": Y[:, :, :k], "ed": Y[:, :, k:2 * k],
                          "u": Y[:, :, 2 * k:2 * k + n_u], "saturated": Y[:, :, 2 * k + n_u] > 0.5,
                          "residual": Y[:, :, 2 * k + n_u + 1], "q": Y[:, :, 2 * k + n_u + 2:]}
         return res
 
 
     # ------------------------------------------------------------------ reference implementation
-    def simulate_python(self, q0, reference, run: Run, *, period: float, nu0=None) -> dict:
+    def simulate_python(self, q0, reference, run: Run, *, Ts: float, nu0=None) -> dict:
         """The same loop written step by step in Python over the runtime's API (slow).
 
         Every period calls the generated functions one at a time through
@@ -801,18 +581,18 @@ class ClosedLoop:
             (K, n_q) and ``z_final`` (n_z,).
         """
         m, pl, k = self.model, self.plant, self.k
-        R = _matrix(reference, 3 * k, "simulate_python: reference")
-        cfg = self._split(self.run_constants(run, period, 1.0), self._cfg_layout())
+        R = as_samples("simulate_python: reference", reference, 3 * k)
+        cfg = self._split(self.run_constants(run, Ts, 1.0), self._cfg_layout())
         pp, pc = cfg["p_plant"], cfg["p_ctrl"]
-        x0 = self._split(self.initial_state(q0, R[0], period, nu0, pp), self._layout())
+        x0 = self._split(self.initial_state(q0, R[0], Ts, nu0, pp), self._layout())
         z = x0["z"].copy()
         line = [x0["buf"][i * self.n_sample:(i + 1) * self.n_sample] for i in range(self.max_latency)]
         W = np.random.default_rng(run.seed).standard_normal((R.shape[0], 2 * k))
-        ei, L, h = np.zeros(k), run.latency_steps, period / self.substeps
+        ei, L, h = np.zeros(k), run.latency_steps, Ts / self.substeps
         log = {n: [] for n in ("e", "ed", "u", "saturated", "q", "qd")}
         for j, r in enumerate(R):
             q, nu = z[:pl.n_q], z[pl.n_q:]
-            qd = self._speeds_np(q, nu, pp)
+            qd = pl.speeds_numeric(q, nu, pp)
             onboard = np.r_[q[k:], qd[k:]]
             sample = np.r_[q[:k] + cfg["sigma"][:k] * W[j, :k], nu + cfg["sigma"][k:] * W[j, k:], r[:2 * k], onboard]
             late = sample if L == 0 else line[self.max_latency - L]
@@ -832,32 +612,10 @@ class ClosedLoop:
                             ("q", q), ("qd", qd)):
                 log[name].append(v)
             for _ in range(self.substeps):
-                z = self._rk4_np(z, u_act, pp, h)
+                z = pl.rk4(z, u_act, pp, h, 1)
         out = {n: np.array(v) for n, v in log.items()}
-        out.update(t=period * np.arange(R.shape[0]), z_final=z)
+        out.update(t=Ts * np.arange(R.shape[0]), z_final=z)
         return out
-
-    def _speeds_np(self, q, nu, p) -> np.ndarray:
-        pl, qd = self.plant, np.empty(self.plant.n_q)
-        qd[pl.independent] = nu
-        if pl._A is not None:
-            A = self.model.constraint_matrix(q, p)
-            qd[pl.dependent] = -np.linalg.solve(A[:, pl.dependent], A[:, pl.independent] @ nu)
-        return qd
-
-    def _rk4_np(self, z, u, p, h):
-        pl = self.plant
-
-        def f(zz):
-            q, nu = zz[:pl.n_q], zz[pl.n_q:]
-            qd = self._speeds_np(q, nu, p)
-            return np.r_[qd, self.model.forward_dynamics(q, qd, u, p)[pl.independent]]
-
-        k1 = f(z)
-        k2 = f(z + h / 2 * k1)
-        k3 = f(z + h / 2 * k2)
-        k4 = f(z + h * k3)
-        return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     def _drive_np(self, drive, q, qd, qc, qdc, u, pp, pc):
         m, lim = self.model, self._limit is not None
@@ -872,39 +630,6 @@ class ClosedLoop:
         V0 = m.motor_voltage(q, qd, zero, pp)
         G = np.column_stack([m.motor_voltage(q, qd, e, pp) - V0 for e in np.eye(u.size)])
         return np.linalg.solve(G, V - V0), bool(np.abs(u_c - u).max() > tol)
-
-
-def _mapaccum(f: ca.Function, K: int) -> ca.Function:
-    """``f.mapaccum(K)`` (first input/output accumulated), nested in chunks for long horizons.
-
-    Same signature and result as CasADi's flat mapaccum, whose construction time grows
-    quickly with ``K`` (seconds for 10^4 steps); the nested one builds in milliseconds.
-    """
-    if K <= CHUNK:
-        return f.mapaccum("acc", K)
-    m, r = divmod(K, CHUNK)
-    ins = [ca.MX.sym(f.name_in(0), f.sparsity_in(0))]
-    ins += [ca.MX.sym(f.name_in(i), f.size1_in(i), CHUNK) for i in range(1, f.n_in())]
-    outs = f.mapaccum("acc", CHUNK)(*ins)
-    chunk = ca.Function("chunk", ins, [outs[0][:, CHUNK - 1], *outs])
-    x0 = ca.MX.sym("x0", f.sparsity_in(0))
-    seq = [ca.MX.sym(f.name_in(i), f.size1_in(i), K) for i in range(1, f.n_in())]
-    res = chunk.mapaccum("chunks", m)(x0, *[s[:, :m * CHUNK] for s in seq])
-    parts = [[o] for o in res[1:]]
-    if r:
-        tail = f.mapaccum("tail", r)(res[0][:, m - 1], *[s[:, m * CHUNK:] for s in seq])
-        for p, o in zip(parts, tail):
-            p.append(o)
-    return ca.Function("acc_nested", [x0, *seq], [ca.horzcat(*p) for p in parts])
-
-
-def _flat_horizon(step: ca.Function, K: int) -> ca.Function:
-    """``(x0, REF (., K), NOISE (., K), cfg) -> (x_K, Y)`` by one mapaccum of the step."""
-    x0, cfg = ca.MX.sym("x0", step.size1_in(0)), ca.MX.sym("cfg", step.size1_in(3))
-    R, W = ca.MX.sym("ref", step.size1_in(1), K), ca.MX.sym("noise", step.size1_in(2), K)
-    Xs, Y = step.mapaccum("loop", K)(x0, R, W, ca.repmat(cfg, 1, K))
-    return ca.Function(f"run{K}", [x0, R, W, cfg], [Xs[:, K - 1], Y], ["x0", "ref", "noise", "cfg"],
-                       ["x_final", "y"])
 
 
 def _run_block(loop: ClosedLoop, X0: np.ndarray, REF: np.ndarray, K: int, seeds: list,
@@ -922,38 +647,3 @@ def _run_block(loop: ClosedLoop, X0: np.ndarray, REF: np.ndarray, K: int, seeds:
     return np.asarray(final).T, Y
 
 
-# =========================================================================== checks
-def _check_period(period: float, substeps: int) -> None:
-    if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
-        raise ValueError(f"period must be finite and > 0, got {period!r}")
-    if int(substeps) != substeps or substeps < 1:
-        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
-
-
-def _vector(a, n: int, what: str) -> np.ndarray:
-    v = np.asarray(a, dtype=float)
-    if v.shape not in ((n,), (n, 1)):
-        raise ValueError(f"{what} must have shape ({n},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{what} contains NaN or Inf")
-    return v.ravel()
-
-
-def _matrix(a, cols: int, what: str) -> np.ndarray:
-    m = np.asarray(a, dtype=float)
-    if m.ndim != 2 or m.shape[1] != cols or m.shape[0] < 1:
-        raise ValueError(f"{what} must have shape (K, {cols}) with K >= 1, got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ValueError(f"{what} contains NaN or Inf")
-    return m
-
-
-def _gain(g, n: int, what: str) -> np.ndarray:
-    v = np.asarray(g, dtype=float)
-    if v.ndim == 0:
-        v = np.full(n, float(v))
-    if v.shape != (n,):
-        raise ValueError(f"{what} must be a scalar or have shape ({n},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{what} contains NaN or Inf")
-    return v
