@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from runtime.validation import as_gain, as_vector, positive
+
 __all__ = ["SingularConfigurationError", "computed_torque", "damped_least_squares", "REQUIRED_FUNCTIONS"]
 
 #: generated functions :func:`computed_torque` uses (emitted for models with a partition)
@@ -64,8 +66,8 @@ def damped_least_squares(B: np.ndarray, v: np.ndarray, damping: float) -> np.nda
     numpy.ndarray, (m,)
     """
     B = np.asarray(B, dtype=float)
-    v = _vector(v, B.shape[0], "v")
-    damping = _positive(damping, "damping")
+    v = as_vector("computed_torque: v", v, B.shape[0], column=True)
+    damping = positive("damping", damping)
     gram = B @ B.T + damping**2 * np.eye(B.shape[0])
     return B.T @ scipy.linalg.solve(gram, v, assume_a="pos")
 
@@ -108,13 +110,15 @@ def computed_torque(model, q, qd, q1dd_r, e, ed, Kp, Kd, p=None, cond_max: float
     _require(model)
     n = model.pd_control.in_shapes[0][0]
     k = model.reduced_mass.out_shapes[0][0]
-    q, qd = _vector(q, n, "q"), _vector(qd, n, "qd")
-    q1dd_r, e, ed = _vector(q1dd_r, k, "q1dd_r"), _vector(e, k, "e"), _vector(ed, k, "ed")
-    Kp, Kd = _gain(Kp, k, "Kp"), _gain(Kd, k, "Kd")
+    q = as_vector("computed_torque: q", q, n, column=True)
+    qd = as_vector("computed_torque: qd", qd, n, column=True)
+    q1dd_r = as_vector("computed_torque: q1dd_r", q1dd_r, k, column=True)
+    e, ed = as_vector("computed_torque: e", e, k, column=True), as_vector("computed_torque: ed", ed, k, column=True)
+    Kp, Kd = as_gain("computed_torque: Kp", Kp, k), as_gain("computed_torque: Kd", Kd, k)
     if not (np.isfinite(cond_max) and cond_max >= 1):
         raise ValueError(f"computed_torque: cond_max must be a finite number >= 1, got {cond_max!r}")
     if damping is not None:
-        damping = _positive(damping, "damping")
+        damping = positive("damping", damping)
     cond = model.control_conditioning(q, p)
     if np.isfinite(cond) and 0 < cond <= cond_max:  # a rounded e_min <= 0 (cond <= 0) is singular too
         return model.pd_control(q, qd, q1dd_r, e, ed, Kp, Kd, p)
@@ -132,27 +136,3 @@ def _require(model) -> None:
     if missing:
         raise ValueError(f"computed_torque: model {getattr(model, 'name', model)!r} lacks {', '.join(missing)}; "
                          "only models emitted with a partition (md.partition) have the computed-torque law")
-
-
-def _vector(a, size: int, what: str) -> np.ndarray:
-    arr = np.asarray(a, dtype=float)
-    if arr.shape not in ((size,), (size, 1)):
-        raise ValueError(f"computed_torque: {what} must have shape ({size},), got {arr.shape}")
-    arr = arr.reshape(size)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"computed_torque: {what} contains NaN or Inf: {arr}")
-    return arr
-
-
-def _gain(K, size: int, what: str) -> np.ndarray:
-    arr = np.asarray(K, dtype=float)
-    if arr.ndim == 0:
-        arr = np.full(size, float(arr))
-    return _vector(arr, size, what)
-
-
-def _positive(x, what: str) -> float:
-    x = float(x)
-    if not (np.isfinite(x) and x > 0):
-        raise ValueError(f"{what} must be a finite positive number, got {x!r}")
-    return x

@@ -29,6 +29,8 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from runtime.casadi_tools import bind_buffers
+
 
 def _generated_root() -> Path:
     """The ``generated`` data package (installed or in the source tree)."""
@@ -192,11 +194,7 @@ class GeneratedFunction:
         self._inbufs = [self._inall[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
         self._flat_shapes = [(n,) for n in sizes]
         self._outbufs = [np.zeros(int(np.prod(s))) for s in self.out_shapes]
-        self._buf, self._eval = f.buffer()
-        for i, b in enumerate(self._inbufs):
-            self._buf.set_arg(i, memoryview(b))
-        for i, b in enumerate(self._outbufs):
-            self._buf.set_res(i, memoryview(b))
+        self._buf, self._eval = bind_buffers(f, self._inbufs, self._outbufs)
         self._maps: dict[tuple, tuple] = {}
         self._nsig = len(self.in_names) - self._has_p
         self._one_vector = len(self.out_shapes) == 1 and self.out_shapes[0][1] == 1 and not self.out_scalar[0]

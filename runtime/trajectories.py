@@ -32,6 +32,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from runtime.validation import finite_array, positive
+
 __all__ = [
     "Limits",
     "TrapezoidProfile",
@@ -50,34 +52,18 @@ Truncation = Literal["consistent", "naive", "none"]
 # --------------------------------------------------------------------------- checks
 
 
-def _positive(name: str, value: float) -> float:
-    """Return ``value`` as float, or raise if it is not finite and > 0."""
-    v = float(value)
-    if not np.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
-
-
-def _finite(name: str, value: ArrayLike) -> FloatArray:
-    """Return ``value`` as a float array, or raise if it holds NaN/Inf."""
-    a = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return a
-
-
 def _time_grid(duration: float, dt: float | None, t: ArrayLike | None) -> FloatArray:
     """Explicit times ``t``, or a uniform grid ``0, dt, ..`` reaching ``duration``."""
     if t is not None:
         if dt is not None:
             raise ValueError("give either dt or t, not both")
-        tt = _finite("t", t)
+        tt = finite_array("t", t)
         if tt.ndim != 1 or tt.size == 0:
             raise ValueError(f"t must be a non-empty 1-D array, got shape {tt.shape}")
         if np.any(np.diff(tt) <= 0.0):
             raise ValueError("t must be strictly increasing")
         return tt
-    step = _positive("dt", 0.01 if dt is None else dt)
+    step = positive("dt", 0.01 if dt is None else dt)
     n = int(np.ceil(duration / step - 1e-9))
     return np.arange(n + 1) * step
 
@@ -108,11 +94,11 @@ class Limits:
 
     def __post_init__(self) -> None:
         for name in ("v", "a", "w", "alpha"):
-            object.__setattr__(self, name, _positive(f"Limits.{name}", getattr(self, name)))
+            object.__setattr__(self, name, positive(f"Limits.{name}", getattr(self, name)))
 
     def scaled(self, kwc: float) -> Limits:
         """All limits multiplied by the Kinematic Workspace Coefficient ``kwc`` (> 0)."""
-        k = _positive("kwc", kwc)
+        k = positive("kwc", kwc)
         return Limits(k * self.v, k * self.a, k * self.w, k * self.alpha)
 
 
@@ -152,7 +138,7 @@ class TrapezoidProfile:
 
         Phases are half-open, ``[0, t_acc)`` accelerates, so ``sdd(0) = accel``.
         """
-        t = _finite("t", t)
+        t = finite_array("t", t)
         a, vp, t1 = self.accel, self.v_peak, self.t_acc
         t2, tf, d = t1 + self.t_cruise, self.duration, self.distance
         tc = np.clip(t, 0.0, tf)
@@ -180,9 +166,9 @@ def trapezoid_profile(distance: float, v_max: float, a_max: float) -> TrapezoidP
     TrapezoidProfile
         Triangular when ``distance < v_max**2 / a_max``.
     """
-    d = _positive("distance", distance)
-    v = _positive("v_max", v_max)
-    a = _positive("a_max", a_max)
+    d = positive("distance", distance)
+    v = positive("v_max", v_max)
+    a = positive("a_max", a_max)
     if d * a <= v * v:  # both ramps together cover v^2/a: no room to cruise
         vp = float(np.sqrt(a * d))
         return TrapezoidProfile(d, vp, a, vp / a, 0.0)
@@ -223,14 +209,14 @@ class Sinusoid:
     accel_limit: float | None = None
 
     def __post_init__(self) -> None:
-        _positive("Sinusoid.frequency", self.frequency)
-        _positive("Sinusoid.amplitude", self.amplitude)
+        positive("Sinusoid.frequency", self.frequency)
+        positive("Sinusoid.amplitude", self.amplitude)
         if self.truncation not in ("consistent", "naive", "none"):
             raise ValueError(f"Sinusoid.truncation must be consistent/naive/none, got {self.truncation!r}")
         if self.periods is not None and (int(self.periods) != self.periods or self.periods < 1):
             raise ValueError(f"Sinusoid.periods must be a positive integer, got {self.periods!r}")
         if self.accel_limit is not None:
-            _positive("Sinusoid.accel_limit", self.accel_limit)
+            positive("Sinusoid.accel_limit", self.accel_limit)
 
 
 def _clipped_cosine_segments(b: float, a: float) -> list[tuple[float, float, float]]:
@@ -365,7 +351,7 @@ class Trajectory:
     info: dict[str, float] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
-        t = _finite("Trajectory.t", self.t).copy()
+        t = finite_array("Trajectory.t", self.t).copy()
         if t.ndim != 1 or t.size == 0 or np.any(np.diff(t) <= 0.0):
             raise ValueError(
                 f"Trajectory.t must be a non-empty, strictly increasing 1-D array, got shape {t.shape}"
@@ -373,7 +359,7 @@ class Trajectory:
         t.setflags(write=False)
         object.__setattr__(self, "t", t)
         for name in ("q1", "q1d", "q1dd"):
-            a = _finite(f"Trajectory.{name}", getattr(self, name)).copy()
+            a = finite_array(f"Trajectory.{name}", getattr(self, name)).copy()
             if a.shape != (t.size, 3):
                 raise ValueError(f"Trajectory.{name} must have shape ({t.size}, 3), got {a.shape}")
             a.setflags(write=False)
@@ -412,7 +398,7 @@ class Trajectory:
         -------
         Trajectory
         """
-        tq = np.atleast_1d(_finite("times", times))
+        tq = np.atleast_1d(finite_array("times", times))
         if tq.ndim != 1:
             raise ValueError(f"times must be scalar or 1-D, got shape {tq.shape}")
         if extrapolate not in ("raise", "hold"):
@@ -500,12 +486,12 @@ def circle(
     Trajectory
         ``psi`` unwrapped, from ``wrap(phi0 + pi)`` to that ``+ 2 pi direction``.
     """
-    r = _positive("radius", radius)
+    r = positive("radius", radius)
     lim = limits.scaled(kwc)
-    c = _finite("centre", centre)
+    c = finite_array("centre", centre)
     if c.shape != (2,):
         raise ValueError(f"centre must have shape (2,), got {c.shape}")
-    phi0 = float(_finite("start_angle", start_angle))
+    phi0 = float(finite_array("start_angle", start_angle))
     if direction not in (1, -1):
         raise ValueError(f"direction must be 1 or -1, got {direction!r}")
     v_max, a_max = min(lim.v, lim.w * r), min(lim.a, lim.alpha * r)
@@ -554,7 +540,7 @@ def _affine(
 
 def _start_pose(start: ArrayLike) -> FloatArray:
     """Validated start pose ``[x, y, psi]``."""
-    p = _finite("start", start)
+    p = finite_array("start", start)
     if p.shape != (3,):
         raise ValueError(f"start must have shape (3,), got {p.shape}")
     return p
@@ -620,7 +606,7 @@ def line(
         Bad inputs, or a cruise shorter than the sinusoid's periods.
     """
     lim = limits.scaled(kwc)
-    th = float(_finite("angle", angle))
+    th = float(finite_array("angle", angle))
     e = np.array([np.cos(th), np.sin(th), 0.0])
     tt, s, sd, sdd, info = _one_axis(distance, lim.v, lim.a, limits.a, perturbation, dt, t)
     return _affine(tt, s, sd, sdd, _start_pose(start), e, info)
@@ -641,7 +627,7 @@ def spin(
     Same parameters as :func:`line`, with ``limits.w`` and ``limits.alpha``
     instead of ``v`` and ``a``; a perturbation's amplitude is in rad.
     """
-    ang = float(_finite("angle", angle))
+    ang = float(finite_array("angle", angle))
     if ang == 0.0:
         raise ValueError("spin angle must be non-zero")
     lim = limits.scaled(kwc)

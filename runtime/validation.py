@@ -126,7 +126,7 @@ def as_gain(name: str, value: object, size: int) -> np.ndarray:
     if v.ndim == 0:
         v = np.full(size, float(v))
     if v.shape != (size,) and v.shape != (size, 1):
-        raise ValueError(f"{name} must be a scalar or have shape ({size},), got {v.shape}")
+        raise ValueError(f"{name} must have shape ({size},) (or be a scalar), got {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{name} contains NaN or Inf")
     return v.reshape(size)
