@@ -11,7 +11,7 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
     qdd = model.forward_dynamics.batch(Q, QD, U)         # (N, n) stacked, one compiled call
 
 Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
-skips CasADi's argument conversion (~30-100 us) and costs ~1-3 us. The compiled shared
+skips CasADi's argument conversion (the bulk of a small call's cost). The compiled shared
 library (``make lib``) is used when present and built from the manifest's C source.
 """
 

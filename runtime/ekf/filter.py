@@ -16,7 +16,7 @@ from runtime.validation import as_matrix, as_vector, finite, positive
 
 __all__ = ["Sensor", "Update", "ContinuousDiscreteEKF", "nees", "chi2_bounds", "JIT_FLAGS"]
 
-JIT_FLAGS = ("-O0",)  # the RK4 step of (x, P) is a large function: -O0 compiles it several times faster than -O1
+JIT_FLAGS = ("-O0",)  # the RK4 step of (x, P) is a large function: -O0 compiles it much faster than -O1
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,8 @@ class ContinuousDiscreteEKF:
     max_step : float
         Largest RK4 step of the prediction, s.
     jit : bool
-        JIT-compile the prediction and updates (gcc, ``-O0``): ~1 s once, then ~5x faster.
+        JIT-compile the prediction and updates (gcc, ``-O0``): a compilation once, then
+        several times faster calls.
 
     Attributes
     ----------

@@ -60,17 +60,16 @@ class MPCSettings:
         and row infinity norms, then a cost factor) are computed once on the
         first QP and applied by the controller, with OSQP's own scaling off.
         OSQP re-runs its equilibration on every matrix update; skipping that
-        cuts a 5-state, N = 50 matrix update from ~125 us to ~40 us (the
-        numeric refactorization alone). OSQP's tolerances then apply to the
+        leaves the numeric refactorization alone (``bench/mpc.py`` measures
+        it). OSQP's tolerances then apply to the
         equilibrated problem. ``"osqp"``: leave the scaling to OSQP.
     scaling : int
         Number of Ruiz passes (OSQP's ``scaling``; 0 disables scaling).
     jit : bool
         Compile the horizon linearization to C with the system compiler
-        (CasADi ``jit``, ``gcc -O2``; ~0.5 s at setup). About 8x faster than
-        CasADi's virtual machine (measured 26 us vs 214 us for a 5-state
-        model at N = 50), which is what keeps such a model within a 0.3 ms
-        step. Falls back to the virtual machine, with a warning, when
+        (CasADi ``jit``, ``gcc -O2``, once at setup): several times faster
+        than CasADi's virtual machine per step (``bench/mpc.py`` compares
+        both). Falls back to the virtual machine, with a warning, when
         compilation fails or the model calls ``casadi.external`` functions
         (already compiled; the JIT object could not link against them).
     accept_inaccurate : bool

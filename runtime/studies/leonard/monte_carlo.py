@@ -58,8 +58,8 @@ class MonteCarlo:
     substep : float
         Largest RK4 substep [s].
     jit : bool or 'auto'
-        Compile the period function to C with CasADi's JIT (gcc; ~1.5 s once, then ~5x
-        faster).  ``'auto'``: when a C compiler is found and a rollout has more than
+        Compile the period function to C with CasADi's JIT (gcc; a compilation once, then
+        several times faster).  ``'auto'``: when a C compiler is found and a rollout has more than
         ``JIT_ABOVE`` periods in total.  Falls back to CasADi's virtual machine on failure.
     limit : float, optional
         Clip the regulator's voltage correction to ``+-limit`` [V] (``None``: unbounded, the

@@ -99,7 +99,7 @@ def _entries(res: dict) -> list:
         res["homer"]
     E.append(Entry("mpc.leonard.line.final_cross_track", {"mpc": lin["mpc"].metrics[
         "final_abs_cross_track_m"], "lqr": lin["lqr"].metrics["final_abs_cross_track_m"]}, "mpc",
-        thesis=0.01, relation="<", unit="m", where="issue #6 (converges to the line)",
+        thesis=0.01, relation="<", unit="m", where="design target (converges to the line)",
         note="straight line from 1 m offset, noise free; +-24 V correction limits"))
     E.append(Entry("mpc.leonard.line.rms_cross_track", {"mpc": lin["mpc"].metrics[
         "rms_cross_track_m"]}, "mpc", thesis=lin["lqr"].metrics["rms_cross_track_m"],
@@ -107,7 +107,7 @@ def _entries(res: dict) -> list:
         note="MPC no worse than the clipped LQR"))
     E.append(Entry("mpc.leonard.lane_change.max_cross_track", {"mpc": lane["mpc"].metrics[
         "max_abs_cross_track_m"], "lqr": lane["lqr"].metrics["max_abs_cross_track_m"]}, "mpc",
-        thesis=0.1, relation="<", unit="m", where="issue #6 (3.5 m lane change at V)"))
+        thesis=0.1, relation="<", unit="m", where="design target (3.5 m lane change at V)"))
     for name, r in (("line", lin), ("lane_change", lane)):
         E.append(Entry(f"mpc.leonard.{name}.max_correction", {"mpc": r["mpc"].metrics[
             "max_abs_correction_V"]}, "mpc", thesis=LEONARD_LIMIT + 1e-6, relation="<=",
@@ -186,8 +186,8 @@ def _noise_table(mc: dict) -> list[str]:
 
 def _section(res: dict) -> str:
     lines = ["Per controller: max/RMS error, voltages, per-step time (median / p95), solver "
-             "status counts. Times are wall times of the whole controller step on this "
-             "2-core machine.", "", "| case | law | max err | RMS err | max volt. | "
+             "status counts. Times are wall times of the whole controller step on the machine "
+             "that ran this report.", "", "| case | law | max err | RMS err | max volt. | "
              "median [ms] | p95 [ms] | fallbacks | statuses |", "|---|---|---|---|---|---|---|"
              "---|---|"]
     for name, pair in res["leonard"].items():
