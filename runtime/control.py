@@ -127,15 +127,15 @@ def dlyap(A: np.ndarray, W: np.ndarray) -> np.ndarray:
     return 0.5 * (X + X.T)
 
 
-def _check_loop(Phi, Gamma, H, K, Q, R) -> tuple[np.ndarray, ...]:
+def _check_loop(Phi, Gamma, H, K, QN, RN) -> tuple[np.ndarray, ...]:
     Phi = as_matrix("Phi", Phi, square=True)
     n = Phi.shape[0]
     Gamma = as_matrix("Gamma", Gamma, rows=n)
     H = as_matrix("H", H, cols=n)
     K = as_matrix("K", K, rows=Gamma.shape[1], cols=n)
-    Q = as_matrix("Q", Q, rows=n, psd=True)
-    R = as_matrix("R", R, rows=H.shape[0], pd=True)
-    return Phi, Gamma, H, K, Q, R
+    QN = as_matrix("QN", QN, rows=n, psd=True)
+    RN = as_matrix("RN", RN, rows=H.shape[0], pd=True)
+    return Phi, Gamma, H, K, QN, RN
 
 
 def _check_form(form: str) -> None:
@@ -143,11 +143,11 @@ def _check_form(form: str) -> None:
         raise ValueError(f"form must be one of {_FORMS}, got {form!r}")
 
 
-def _estimator_gain(Phi, H, Q, R, L, form: str) -> np.ndarray:
+def _estimator_gain(Phi, H, QN, RN, L, form: str) -> np.ndarray:
     """The gain the form uses: given ``L`` or the steady-state Kalman filter's."""
     if L is not None:
         return as_matrix("L", L, rows=Phi.shape[0], cols=H.shape[0])
-    kf = steady_state_kalman(Phi, H, Q, R)
+    kf = steady_state_kalman(Phi, H, QN, RN)
     return kf.K_filter if form == "current" else kf.K_predictor
 
 
@@ -243,7 +243,7 @@ class LQGCovariance:
 
 
 def lqg_covariance(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndarray,
-                   Q: np.ndarray, R: np.ndarray, *, form: str = "predictor",
+                   QN: np.ndarray, RN: np.ndarray, *, form: str = "predictor",
                    L: np.ndarray | None = None) -> LQGCovariance:
     """Steady-state covariance of the LQG loop from a discrete Lyapunov equation.
 
@@ -254,15 +254,15 @@ def lqg_covariance(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndar
     H : (m, n) array_like
     K : (p, n) array_like
         Regulator gain (``u = -K x_hat``), e.g. from :func:`dlqr`.
-    Q : (n, n) array_like
+    QN : (n, n) array_like
         Process-noise covariance (``w`` added to ``x(k+1)``).
-    R : (m, m) array_like
+    RN : (m, m) array_like
         Measurement-noise covariance.
     form : {'current', 'predictor'}
         Which estimate feeds the regulator (module docstring).
     L : (n, m) array_like, optional
         Estimator gain of that form (filter gain for ``'current'``, predictor gain for
-        ``'predictor'``); default: the steady-state Kalman gain for ``Q`` and ``R``.
+        ``'predictor'``); default: the steady-state Kalman gain for ``QN`` and ``RN``.
 
     Returns
     -------
@@ -274,17 +274,17 @@ def lqg_covariance(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndar
         Bad inputs, or a closed loop that is not strictly stable.
     """
     _check_form(form)
-    Phi, Gamma, H, K, Q, R = _check_loop(Phi, Gamma, H, K, Q, R)
+    Phi, Gamma, H, K, QN, RN = _check_loop(Phi, Gamma, H, K, QN, RN)
     n = Phi.shape[0]
-    L = _estimator_gain(Phi, H, Q, R, L, form)
+    L = _estimator_gain(Phi, H, QN, RN, L, form)
     A_cl, B_w, B_v = lqg_closed_loop(Phi, Gamma, H, K, L, form)
-    Z = dlyap(A_cl, B_w @ Q @ B_w.T + B_v @ R @ B_v.T)
+    Z = dlyap(A_cl, B_w @ QN @ B_w.T + B_v @ RN @ B_v.T)
     M, Nv = _estimate_map(H, L, form)
     # v(k) is independent of z(k) (z(k) holds noise up to k-1 only).
-    X_hat = M @ Z @ M.T + Nv @ R @ Nv.T
+    X_hat = M @ Z @ M.T + Nv @ RN @ Nv.T
     # Error of the used estimate: x - x_hat = -M_e e - Nv v with M = [I, M_e].
     M_e = M[:, n:]
-    P = M_e @ Z[n:, n:] @ M_e.T + Nv @ R @ Nv.T
+    P = M_e @ Z[n:, n:] @ M_e.T + Nv @ RN @ Nv.T
     sym = lambda A: 0.5 * (A + A.T)
     return LQGCovariance(Z[:n, :n], sym(X_hat), sym(P), sym(K @ X_hat @ K.T), Z, A_cl, L, form)
 
@@ -323,7 +323,7 @@ def _psd_factor(name: str, C: np.ndarray) -> np.ndarray:
 
 
 def simulate_lqg(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndarray,
-                 Q: np.ndarray, R: np.ndarray, *, form: str = "predictor",
+                 QN: np.ndarray, RN: np.ndarray, *, form: str = "predictor",
                  L: np.ndarray | None = None, n_runs: int = 1000, n_steps: int = 500,
                  burn_in: int = 100, seed: int | None = 0) -> LQGSimulation:
     """Direct simulation of the linear LQG loop with Gaussian noise, vectorized over runs.
@@ -333,7 +333,7 @@ def simulate_lqg(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndarra
 
     Parameters
     ----------
-    Phi, Gamma, H, K, Q, R, form, L
+    Phi, Gamma, H, K, QN, RN, form, L
         As in :func:`lqg_covariance`.
     n_runs : int
         Independent runs.
@@ -349,13 +349,13 @@ def simulate_lqg(Phi: np.ndarray, Gamma: np.ndarray, H: np.ndarray, K: np.ndarra
     LQGSimulation
     """
     _check_form(form)
-    Phi, Gamma, H, K, Q, R = _check_loop(Phi, Gamma, H, K, Q, R)
+    Phi, Gamma, H, K, QN, RN = _check_loop(Phi, Gamma, H, K, QN, RN)
     if not (int(n_runs) >= 1 and 0 <= int(burn_in) < int(n_steps)):
         raise ValueError(f"need n_runs >= 1 and 0 <= burn_in < n_steps, got "
                          f"n_runs={n_runs}, n_steps={n_steps}, burn_in={burn_in}")
-    L = _estimator_gain(Phi, H, Q, R, L, form)
+    L = _estimator_gain(Phi, H, QN, RN, L, form)
     n, m, p = Phi.shape[0], H.shape[0], Gamma.shape[1]
-    Fw, Fv = _psd_factor("Q", Q), _psd_factor("R", R)
+    Fw, Fv = _psd_factor("QN", QN), _psd_factor("RN", RN)
     rng = np.random.default_rng(seed)
     x, xp = np.zeros((n_runs, n)), np.zeros((n_runs, n))
     sums = {"x": np.zeros((n, n)), "xh": np.zeros((n, n)), "u": np.zeros((p, p))}

@@ -2,14 +2,14 @@
 
 Model and timing (shared with :mod:`runtime.control`)::
 
-    x(k+1) = Phi x(k) + Gamma u(k) + w(k),   E[w w^T] = Q
-    y(k)   = H x(k) + v(k),                  E[v v^T] = R
+    x(k+1) = Phi x(k) + Gamma u(k) + w(k),   E[w w^T] = QN
+    y(k)   = H x(k) + v(k),                  E[v v^T] = RN
 
 Per step the measurement update turns the a-priori estimate ``x(k|k-1)`` (covariance
 ``P_prior``, Leonard's ``P-bar``, eq. 89) into the a-posteriori ``x(k|k)`` (``P_post``,
 ``P-hat``, eq. 88); the time update propagates ``x(k|k)`` to ``x(k+1|k)``::
 
-    K_filter    = P_prior H^T (H P_prior H^T + R)^-1
+    K_filter    = P_prior H^T (H P_prior H^T + RN)^-1
     x(k|k)      = x(k|k-1) + K_filter (y(k) - H x(k|k-1))
     x(k+1|k)    = Phi x(k|k) + Gamma u(k)
                 = Phi x(k|k-1) + Gamma u(k) + K_predictor (y(k) - H x(k|k-1)),
@@ -42,25 +42,25 @@ _STABILITY_MARGIN = 1e-9
 _DIVERGED = 1e100
 
 
-def _check_system(Phi, H, Q, Rm) -> tuple[np.ndarray, ...]:
+def _check_system(Phi, H, QN, RN) -> tuple[np.ndarray, ...]:
     Phi = as_matrix("Phi", Phi, square=True)
     n = Phi.shape[0]
     H = as_matrix("H", H, cols=n)
-    Q = as_matrix("Q", Q, rows=n, psd=True)
-    Rm = as_matrix("Rm", Rm, rows=H.shape[0], pd=True)
-    return Phi, H, Q, Rm
+    QN = as_matrix("QN", QN, rows=n, psd=True)
+    RN = as_matrix("RN", RN, rows=H.shape[0], pd=True)
+    return Phi, H, QN, RN
 
 
-def _filter_gain(P_prior: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> np.ndarray:
-    """``P H^T (H P H^T + R)^-1`` through a Cholesky solve of the innovation covariance."""
-    S = H @ P_prior @ H.T + Rm
+def _filter_gain(P_prior: np.ndarray, H: np.ndarray, RN: np.ndarray) -> np.ndarray:
+    """``P H^T (H P H^T + RN)^-1`` through a Cholesky solve of the innovation covariance."""
+    S = H @ P_prior @ H.T + RN
     return scipy.linalg.cho_solve(scipy.linalg.cho_factor(0.5 * (S + S.T)), H @ P_prior).T
 
 
-def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> np.ndarray:
-    """Joseph-form update ``(I-KH) P (I-KH)^T + K R K^T``: PSD for any gain ``K``."""
+def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, RN: np.ndarray) -> np.ndarray:
+    """Joseph-form update ``(I-KH) P (I-KH)^T + K RN K^T``: PSD for any gain ``K``."""
     IKH = np.eye(P.shape[-1]) - K @ H
-    P_new = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ Rm @ np.swapaxes(K, -1, -2)
+    P_new = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ RN @ np.swapaxes(K, -1, -2)
     return 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
 
 
@@ -76,7 +76,7 @@ class SteadyStateKalman:
     P_post : (n, n) numpy.ndarray
         A-posteriori covariance of ``x(k|k)`` (eq. 88).
     K_filter : (n, m) numpy.ndarray
-        Measurement-update gain ``P_prior H^T (H P_prior H^T + R)^-1``.
+        Measurement-update gain ``P_prior H^T (H P_prior H^T + RN)^-1``.
     K_predictor : (n, m) numpy.ndarray
         One-step predictor gain ``Phi K_filter``.
     poles : (n,) numpy.ndarray
@@ -90,8 +90,8 @@ class SteadyStateKalman:
     poles: np.ndarray
 
 
-def steady_state_kalman(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray,
-                        Rm: np.ndarray) -> SteadyStateKalman:
+def steady_state_kalman(Phi: np.ndarray, H: np.ndarray, QN: np.ndarray,
+                        RN: np.ndarray) -> SteadyStateKalman:
     """Steady-state Kalman filter from ``scipy.linalg.solve_discrete_are``.
 
     Parameters
@@ -100,9 +100,9 @@ def steady_state_kalman(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray,
         State transition matrix.
     H : (m, n) array_like
         Measurement matrix.
-    Q : (n, n) array_like
+    QN : (n, n) array_like
         Process-noise covariance (symmetric PSD).
-    Rm : (m, m) array_like
+    RN : (m, m) array_like
         Measurement-noise covariance (symmetric PD).
 
     Returns
@@ -113,30 +113,30 @@ def steady_state_kalman(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray,
     ------
     numpy.linalg.LinAlgError
         When no stabilizing solution exists (``(Phi, H)`` not detectable, or a unit-circle
-        mode not excited by ``Q``).
+        mode not excited by ``QN``).
 
     See Also
     --------
     steady_state_kalman_batch : the same for a stack of systems, vectorized.
     """
-    Phi, H, Q, Rm = _check_system(Phi, H, Q, Rm)
+    Phi, H, QN, RN = _check_system(Phi, H, QN, RN)
     try:
-        P = scipy.linalg.solve_discrete_are(Phi.T, H.T, Q, Rm)
+        P = scipy.linalg.solve_discrete_are(Phi.T, H.T, QN, RN)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise np.linalg.LinAlgError(
             f"steady-state Kalman filter: no stabilizing DARE solution ({exc}); "
             "is (Phi, H) detectable?") from None
-    return _assemble(Phi, H, Rm, 0.5 * (P + P.T))
+    return _assemble(Phi, H, RN, 0.5 * (P + P.T))
 
 
-def _assemble(Phi, H, Rm, P) -> SteadyStateKalman:
-    K = _filter_gain(P, H, Rm)
+def _assemble(Phi, H, RN, P) -> SteadyStateKalman:
+    K = _filter_gain(P, H, RN)
     poles = np.linalg.eigvals(Phi - Phi @ K @ H)
     if np.max(np.abs(poles)) >= 1.0 - _STABILITY_MARGIN:
         raise np.linalg.LinAlgError(
             f"steady-state Kalman filter is not stabilizing (|pole| = {np.max(np.abs(poles)):.6g});"
-            " (Phi, H) is not detectable or a unit-circle mode is not excited by Q")
-    return SteadyStateKalman(P, _joseph(P, K, H, Rm), K, Phi @ K, poles)
+            " (Phi, H) is not detectable or a unit-circle mode is not excited by QN")
+    return SteadyStateKalman(P, _joseph(P, K, H, RN), K, Phi @ K, poles)
 
 
 # --------------------------------------------------------------------------- batched steady state
@@ -153,7 +153,7 @@ class SteadyStateKalmanBatch:
     spectral_radius : (b,) numpy.ndarray
         ``max |eig(Phi - K_predictor H)|`` per item (Inf when no solution was found).
     residual : (b,) numpy.ndarray
-        Relative DARE residual ``||Phi P_post Phi^T + Q - P_prior||_F / ||P_prior||_F``.
+        Relative DARE residual ``||Phi P_post Phi^T + QN - P_prior||_F / ||P_prior||_F``.
     iterations : int
         Doubling iterations used.
     fallback : numpy.ndarray of int
@@ -173,10 +173,10 @@ class SteadyStateKalmanBatch:
     failed: np.ndarray
 
 
-def _check_batch(Phi, H, Q, R) -> tuple[np.ndarray, ...]:
+def _check_batch(Phi, H, QN, RN) -> tuple[np.ndarray, ...]:
     """Validate and broadcast to stacks (b, ., .)."""
     arrs = {}
-    for name, val in (("Phi", Phi), ("H", H), ("Q", Q), ("R", R)):
+    for name, val in (("Phi", Phi), ("H", H), ("QN", QN), ("RN", RN)):
         try:
             a = np.asarray(val, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -186,24 +186,24 @@ def _check_batch(Phi, H, Q, R) -> tuple[np.ndarray, ...]:
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} contains NaN or Inf")
         arrs[name] = a if a.ndim == 3 else a[None]
-    Phi, H, Q, R = arrs["Phi"], arrs["H"], arrs["Q"], arrs["R"]
+    Phi, H, QN, RN = arrs["Phi"], arrs["H"], arrs["QN"], arrs["RN"]
     n, m = Phi.shape[-1], H.shape[-2]
-    for name, a, shape in (("Phi", Phi, (n, n)), ("H", H, (m, n)), ("Q", Q, (n, n)),
-                           ("R", R, (m, m))):
+    for name, a, shape in (("Phi", Phi, (n, n)), ("H", H, (m, n)), ("QN", QN, (n, n)),
+                           ("RN", RN, (m, m))):
         if a.shape[1:] != shape:
             raise ValueError(f"{name} must have trailing shape {shape}, got {a.shape[1:]}")
-    sizes = {a.shape[0] for a in (Phi, H, Q, R)} - {1}
+    sizes = {a.shape[0] for a in (Phi, H, QN, RN)} - {1}
     if len(sizes) > 1:
-        raise ValueError(f"batch sizes of Phi, H, Q, R disagree: {sorted(sizes)}")
+        raise ValueError(f"batch sizes of Phi, H, QN, RN disagree: {sorted(sizes)}")
     b = sizes.pop() if sizes else 1
-    for name, a in (("Q", Q), ("R", R)):
+    for name, a in (("QN", QN), ("RN", RN)):
         if np.abs(a - np.swapaxes(a, 1, 2)).max() > 1e-10 * max(np.abs(a).max(), 1e-300):
             raise ValueError(f"{name} must be symmetric")
-    if np.min(np.linalg.eigvalsh(R)) <= 0.0:
-        raise ValueError("R must be positive definite")
-    if np.min(np.linalg.eigvalsh(Q)) < -1e-12 * max(np.abs(Q).max(), 1.0):
-        raise ValueError("Q must be positive semi-definite")
-    return tuple(np.broadcast_to(a, (b,) + a.shape[1:]) for a in (Phi, H, Q, R))
+    if np.min(np.linalg.eigvalsh(RN)) <= 0.0:
+        raise ValueError("RN must be positive definite")
+    if np.min(np.linalg.eigvalsh(QN)) < -1e-12 * max(np.abs(QN).max(), 1.0):
+        raise ValueError("QN must be positive semi-definite")
+    return tuple(np.broadcast_to(a, (b,) + a.shape[1:]) for a in (Phi, H, QN, RN))
 
 
 def _sda(A, G, X, tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -248,18 +248,18 @@ def _sym(A: np.ndarray) -> np.ndarray:
     return 0.5 * (A + np.swapaxes(A, -1, -2))
 
 
-def _riccati(Phi, H, Q, R, P) -> tuple[np.ndarray, ...]:
+def _riccati(Phi, H, QN, RN, P) -> tuple[np.ndarray, ...]:
     """Filter gain, Joseph-form ``P_post`` and relative residual of the filter DARE (stacks)."""
     HP = H @ P
-    K = np.swapaxes(np.linalg.solve(H @ np.swapaxes(HP, 1, 2) + R, HP), 1, 2)
-    P_post = _joseph(P, K, H, R)
-    res = _sym(Phi @ P_post @ np.swapaxes(Phi, 1, 2) + Q) - P
+    K = np.swapaxes(np.linalg.solve(H @ np.swapaxes(HP, 1, 2) + RN, HP), 1, 2)
+    P_post = _joseph(P, K, H, RN)
+    res = _sym(Phi @ P_post @ np.swapaxes(Phi, 1, 2) + QN) - P
     rel = np.linalg.norm(res, axis=(1, 2)) / np.maximum(
         np.linalg.norm(P, axis=(1, 2)), np.finfo(float).tiny)
     return K, P_post, res, rel
 
 
-def _newton(Phi, H, Q, R, P, steps: int = 2) -> np.ndarray:
+def _newton(Phi, H, QN, RN, P, steps: int = 2) -> np.ndarray:
     """Polish DARE solutions by Newton (Hewer) steps on the residual, vectorized.
 
     Solves the Stein equation ``D = Acl D Acl^T + Res(P)`` (``Acl = Phi (I - K H)``) through
@@ -269,7 +269,7 @@ def _newton(Phi, H, Q, R, P, steps: int = 2) -> np.ndarray:
     b, n = P.shape[0], P.shape[-1]
     eye = np.eye(n)
     for _ in range(steps):
-        K, _, res, rel = _riccati(Phi, H, Q, R, P)
+        K, _, res, rel = _riccati(Phi, H, QN, RN, P)
         Acl = Phi @ (eye - K @ H)
         kron = np.einsum("bij,bkl->bikjl", Acl, Acl).reshape(b, n * n, n * n)
         try:
@@ -277,7 +277,7 @@ def _newton(Phi, H, Q, R, P, steps: int = 2) -> np.ndarray:
         except np.linalg.LinAlgError:
             break
         P_new = P + _sym(D.reshape(b, n, n))
-        better = _riccati(Phi, H, Q, R, P_new)[3] < rel
+        better = _riccati(Phi, H, QN, RN, P_new)[3] < rel
         P = np.where(better[:, None, None], P_new, P)
     return P
 
@@ -289,8 +289,8 @@ def _stable_radius(Phi, H, K) -> np.ndarray:
 def steady_state_kalman_batch(
     Phi: np.ndarray,
     H: np.ndarray,
-    Q: np.ndarray,
-    R: np.ndarray,
+    QN: np.ndarray,
+    RN: np.ndarray,
     *,
     tol: float = 1e-14,
     max_iter: int = 80,
@@ -301,7 +301,7 @@ def steady_state_kalman_batch(
 ) -> SteadyStateKalmanBatch:
     """Steady-state Kalman filters for many systems at once (structure-preserving doubling).
 
-    Solves the filter DARE ``P = Phi P Phi^T - Phi P H^T (H P H^T + R)^-1 H P Phi^T + Q``
+    Solves the filter DARE ``P = Phi P Phi^T - Phi P H^T (H P H^T + RN)^-1 H P Phi^T + QN``
     for every item of a stack:
 
     1. doubling (:func:`_sda`) vectorized over the stack with ``numpy.linalg.solve``;
@@ -318,9 +318,9 @@ def steady_state_kalman_batch(
         State transition matrices.
     H : (b, m, n) or (m, n) array_like
         Measurement matrices.
-    Q : (b, n, n) or (n, n) array_like
+    QN : (b, n, n) or (n, n) array_like
         Process-noise covariances (symmetric PSD).
-    R : (b, m, m) or (m, m) array_like
+    RN : (b, m, m) or (m, m) array_like
         Measurement-noise covariances (symmetric PD).
     tol : float
         Relative change of the doubling iterate at which an item counts as converged.
@@ -343,29 +343,29 @@ def steady_state_kalman_batch(
     """
     if on_failure not in ("raise", "flag"):
         raise ValueError(f"on_failure must be 'raise' or 'flag', got {on_failure!r}")
-    Phi, H, Q, R = _check_batch(Phi, H, Q, R)
+    Phi, H, QN, RN = _check_batch(Phi, H, QN, RN)
     b = Phi.shape[0]
-    G = np.swapaxes(H, 1, 2) @ np.linalg.solve(R, H)
-    P, done, iterations = _sda(np.swapaxes(Phi, 1, 2).copy(), G, Q.copy(), tol, max_iter)
+    G = np.swapaxes(H, 1, 2) @ np.linalg.solve(RN, H)
+    P, done, iterations = _sda(np.swapaxes(Phi, 1, 2).copy(), G, QN.copy(), tol, max_iter)
     P[~done] = 0.0  # placeholders, retried below
     rel = np.full(b, np.inf)
-    rel[done] = _riccati(Phi[done], H[done], Q[done], R[done], P[done])[3]
+    rel[done] = _riccati(Phi[done], H[done], QN[done], RN[done], P[done])[3]
     polish = np.flatnonzero(done & (rel > polish_above))
     if polish.size:
-        P[polish] = _newton(Phi[polish], H[polish], Q[polish], R[polish], P[polish])
-        rel[polish] = _riccati(Phi[polish], H[polish], Q[polish], R[polish], P[polish])[3]
-    K = _riccati(Phi, H, Q, R, P)[0]
+        P[polish] = _newton(Phi[polish], H[polish], QN[polish], RN[polish], P[polish])
+        rel[polish] = _riccati(Phi[polish], H[polish], QN[polish], RN[polish], P[polish])[3]
+    K = _riccati(Phi, H, QN, RN, P)[0]
     rho = _stable_radius(Phi, H, K)
     rho[~done] = np.inf
     retry = np.flatnonzero((rho >= 1.0 - _STABILITY_MARGIN) | (rel > fallback_above))
-    used = [i for i in retry if _try_scipy(Phi[i], H[i], Q[i], R[i], P, rel, rho, i)]
+    used = [i for i in retry if _try_scipy(Phi[i], H[i], QN[i], RN[i], P, rel, rho, i)]
     failed = np.flatnonzero(~((rho < 1.0 - _STABILITY_MARGIN) & (rel <= accept_below)))
     if failed.size and on_failure == "raise":
         raise np.linalg.LinAlgError(
             f"no stabilizing steady-state Kalman filter for {failed.size} of {b} items "
             f"(first: {failed[:10].tolist()}); not detectable or unit-circle modes not excited")
     P[failed] = 0.0
-    K, P_post, _, _ = _riccati(Phi, H, Q, R, P)
+    K, P_post, _, _ = _riccati(Phi, H, QN, RN, P)
     for arr in (P, P_post, K):
         arr[failed] = np.nan
     return SteadyStateKalmanBatch(
@@ -374,15 +374,15 @@ def steady_state_kalman_batch(
         fallback=np.setdiff1d(np.array(used, dtype=int), failed), failed=failed)
 
 
-def _try_scipy(Phi, H, Q, R, P, rel, rho, i) -> bool:
+def _try_scipy(Phi, H, QN, RN, P, rel, rho, i) -> bool:
     """Replace item ``i`` by scipy's DARE solution when that one is better; True if replaced."""
     try:
-        Pi = _sym(scipy.linalg.solve_discrete_are(Phi.T, H.T, Q, R))[None]
+        Pi = _sym(scipy.linalg.solve_discrete_are(Phi.T, H.T, QN, RN))[None]
     except (np.linalg.LinAlgError, ValueError):
         return False
     if not np.all(np.isfinite(Pi)):
         return False
-    K, _, _, rel_i = _riccati(Phi[None], H[None], Q[None], R[None], Pi)
+    K, _, _, rel_i = _riccati(Phi[None], H[None], QN[None], RN[None], Pi)
     rho_i = _stable_radius(Phi[None], H[None], K)[0]
     old_ok = rho[i] < 1.0 - _STABILITY_MARGIN
     new_ok = rho_i < 1.0 - _STABILITY_MARGIN
@@ -393,10 +393,10 @@ def _try_scipy(Phi, H, Q, R, P, rel, rho, i) -> bool:
 
 
 # --------------------------------------------------------------------------- time-varying
-def kalman_predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray,
+def kalman_predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, QN: np.ndarray,
                    Gamma: np.ndarray | None = None,
                    u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Time update ``x(k+1|k) = Phi x(k|k) + Gamma u(k)``, ``P = Phi P Phi^T + Q``.
+    """Time update ``x(k+1|k) = Phi x(k|k) + Gamma u(k)``, ``P = Phi P Phi^T + QN``.
 
     Parameters
     ----------
@@ -404,7 +404,7 @@ def kalman_predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray,
         A-posteriori estimate ``x(k|k)``.
     P : (n, n) array_like
         Its covariance.
-    Phi, Q : (n, n) array_like
+    Phi, QN : (n, n) array_like
         Transition matrix and process-noise covariance.
     Gamma : (n, p) array_like, optional
         Input matrix (with ``u``).
@@ -420,7 +420,7 @@ def kalman_predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray,
     Phi = as_matrix("Phi", Phi, square=True)
     n = Phi.shape[0]
     P = as_matrix("P", P, rows=n, symmetric=True)
-    Q = as_matrix("Q", Q, rows=n, symmetric=True)
+    QN = as_matrix("QN", QN, rows=n, symmetric=True)
     x = as_vector("x", x, n)
     x_new = Phi @ x
     if (Gamma is None) != (u is None):
@@ -428,16 +428,16 @@ def kalman_predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray,
     if Gamma is not None:
         Gamma = as_matrix("Gamma", Gamma, rows=n)
         x_new = x_new + Gamma @ as_vector("u", u, Gamma.shape[1])
-    P_new = Phi @ P @ Phi.T + Q
+    P_new = Phi @ P @ Phi.T + QN
     return x_new, 0.5 * (P_new + P_new.T)
 
 
 def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray,
-                  Rm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Measurement update in Joseph form, ``(I-KH) P (I-KH)^T + K R K^T``.
+                  RN: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement update in Joseph form, ``(I-KH) P (I-KH)^T + K RN K^T``.
 
     The Joseph form keeps ``P`` symmetric positive definite under round-off where the short
-    form ``(I - K H) P`` can lose definiteness (small ``R``, large ``P``).
+    form ``(I - K H) P`` can lose definiteness (small ``RN``, large ``P``).
 
     Parameters
     ----------
@@ -449,7 +449,7 @@ def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray,
         Measurement ``y(k)``.
     H : (m, n) array_like
         Measurement matrix.
-    Rm : (m, m) array_like
+    RN : (m, m) array_like
         Measurement-noise covariance (PD).
 
     Returns
@@ -461,11 +461,11 @@ def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray,
     P = as_matrix("P", P, square=True, symmetric=True)
     n = P.shape[0]
     H = as_matrix("H", H, cols=n)
-    Rm = as_matrix("Rm", Rm, rows=H.shape[0], pd=True)
+    RN = as_matrix("RN", RN, rows=H.shape[0], pd=True)
     x = as_vector("x", x, n)
     y = as_vector("y", y, H.shape[0])
-    K = _filter_gain(P, H, Rm)
-    return x + K @ (y - H @ x), _joseph(P, K, H, Rm), K
+    K = _filter_gain(P, H, RN)
+    return x + K @ (y - H @ x), _joseph(P, K, H, RN), K
 
 
 @dataclass(frozen=True)
@@ -493,7 +493,7 @@ class CovarianceHistory:
     std_post: np.ndarray
 
 
-def covariance_history(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray, Rm: np.ndarray,
+def covariance_history(Phi: np.ndarray, H: np.ndarray, QN: np.ndarray, RN: np.ndarray,
                        P0: np.ndarray, n_steps: int) -> CovarianceHistory:
     """Run the covariance recursion (eqs. 88-89) from ``P0 = P(0|-1)`` for ``n_steps``.
 
@@ -504,8 +504,8 @@ def covariance_history(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray, Rm: np.nda
     ----------
     Phi : (n, n) array_like
     H : (m, n) array_like
-    Q : (n, n) array_like
-    Rm : (m, m) array_like
+    QN : (n, n) array_like
+    RN : (m, m) array_like
     P0 : (n, n) array_like
         Initial a-priori covariance (symmetric PSD).
     n_steps : int
@@ -515,7 +515,7 @@ def covariance_history(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray, Rm: np.nda
     -------
     CovarianceHistory
     """
-    Phi, H, Q, Rm = _check_system(Phi, H, Q, Rm)
+    Phi, H, QN, RN = _check_system(Phi, H, QN, RN)
     n, m = Phi.shape[0], H.shape[0]
     P = as_matrix("P0", P0, rows=n, psd=True)
     if int(n_steps) < 1:
@@ -524,9 +524,9 @@ def covariance_history(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray, Rm: np.nda
     prior, post, gains = np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, m))
     for k in range(N):
         prior[k] = P
-        gains[k] = _filter_gain(P, H, Rm)
-        post[k] = _joseph(P, gains[k], H, Rm)
-        P = Phi @ post[k] @ Phi.T + Q
+        gains[k] = _filter_gain(P, H, RN)
+        post[k] = _joseph(P, gains[k], H, RN)
+        P = Phi @ post[k] @ Phi.T + QN
         P = 0.5 * (P + P.T)
     diag = lambda A: np.sqrt(np.clip(np.diagonal(A, axis1=1, axis2=2), 0.0, None))
     return CovarianceHistory(prior, post, gains, diag(prior), diag(post))

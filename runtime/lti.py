@@ -3,8 +3,8 @@
 Everything here is generic: matrices in, matrices out, no model names.  The discrete-time
 convention used throughout ``runtime`` is
 
-    x(k+1) = Phi x(k) + Gamma u(k) + w(k),   E[w w^T] = Q,
-    y(k)   = H x(k) + v(k),                  E[v v^T] = R,
+    x(k+1) = Phi x(k) + Gamma u(k) + w(k),   E[w w^T] = QN,
+    y(k)   = H x(k) + v(k),                  E[v v^T] = RN,
 
 with ``Phi, Gamma`` from a zero-order hold over the sample period ``Ts`` (Matlab ``c2d``).
 """

@@ -210,8 +210,8 @@ def test_batch_full_size_grid():
 # ------------------------------------------------------------------ bad inputs
 @pytest.mark.parametrize("call, name", [
     (lambda: steady_state_kalman(np.eye(2), np.ones((1, 3)), np.eye(2), [[1.0]]), "H"),
-    (lambda: steady_state_kalman(np.eye(2), np.ones((1, 2)), [[1, 0], [0, np.nan]], [[1.0]]), "Q"),
-    (lambda: steady_state_kalman(np.eye(2), np.ones((1, 2)), np.eye(2), [[0.0]]), "Rm"),
+    (lambda: steady_state_kalman(np.eye(2), np.ones((1, 2)), [[1, 0], [0, np.nan]], [[1.0]]), "QN"),
+    (lambda: steady_state_kalman(np.eye(2), np.ones((1, 2)), np.eye(2), [[0.0]]), "RN"),
     (lambda: steady_state_kalman(np.ones((2, 3)), np.ones((1, 3)), np.eye(2), [[1.0]]), "Phi"),
     (lambda: kalman_update([0.0, 0.0], np.eye(2), [0.0, 1.0], np.ones((1, 2)), [[1.0]]), "y"),
     (lambda: kalman_predict([0.0], np.eye(1), np.eye(1), np.eye(1), Gamma=np.eye(1)), "u"),
@@ -220,7 +220,7 @@ def test_batch_full_size_grid():
     (lambda: steady_state_kalman_batch(np.ones((3, 2, 2)), np.ones((4, 1, 2)),
                                        np.eye(2), [[1.0]]), "batch"),
     (lambda: steady_state_kalman_batch(np.eye(2)[None], np.ones((1, 2)), np.eye(2),
-                                       [[np.inf]]), "R"),
+                                       [[np.inf]]), "RN"),
     (lambda: steady_state_kalman_batch(np.eye(2), np.ones((1, 3)), np.eye(2), [[1.0]]), "H"),
 ])
 def test_bad_inputs_name_the_argument(call, name):
