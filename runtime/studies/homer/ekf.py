@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -53,6 +53,7 @@ import scipy.optimize
 
 from runtime import ekf as E
 from runtime.casadi_tools import BufferedFunction, make_function
+from runtime.closed_loop import ClosedLoopRun
 from runtime.model import GeneratedModel, load
 from runtime.plant import reduced_state_dynamics, rk4
 from runtime.report import DIFFERS, REPRODUCED, Entry, new_figure
@@ -60,7 +61,7 @@ from runtime.trajectories import circle
 
 from .setup import LIMITS, table2_sigma, table3_gains
 
-__all__ = ["Sensing", "Gains", "ModelPieces", "model_pieces", "build_filter", "closed_loop", "RunResult", "run"]
+__all__ = ["Sensing", "Gains", "ModelPieces", "model_pieces", "build_filter", "closed_loop", "run"]
 
 GRID = 600            # Hz, common grid of the controller (25 Hz) and pose sensors (120, 40 Hz)
 TICK = GRID // 25     # grid units per control period
@@ -188,30 +189,6 @@ def zero_jerk_psd_for_lag(Ts: float, sigma: float, freq_hz: float | None = None,
 
 # --------------------------------------------------------------------------- closed loop
 @dataclass
-class RunResult:
-    """One closed-loop run: tick times, tracking errors, estimates (EKF runs)."""
-
-    feedback: str
-    gains: Gains
-    seed: int
-    t: np.ndarray
-    err_pos: np.ndarray        # |(x, y) - reference| at the ticks, m
-    err_psi: np.ndarray        # |psi - reference|, rad
-    diverged: bool
-    est_err: np.ndarray | None = None   # (N, 9) truth - estimate at the control time (EKF)
-    est_P: np.ndarray | None = None     # (N, 9, 9)
-    stats: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def max_pos(self) -> float:
-        return float(np.max(self.err_pos))
-
-    @property
-    def max_psi(self) -> float:
-        return float(np.max(self.err_psi))
-
-
-@dataclass
 class _Seen:
     """What the controller uses at a tick: model terms at ``(q, qd)``; errors from ``pose``,
     ``rate`` against the reference at grid time ``stamp``."""
@@ -296,7 +273,7 @@ class _Feedback:
 
 def closed_loop(feedback: str, gains: Gains, seed: int = 0, *, sensing: Sensing = Sensing(),
                 mdl: ModelPieces | None = None, ekf: E.ContinuousDiscreteEKF | None = None,
-                radius: float = 1.5, kwc: float = 1.0, duration: float | None = None) -> RunResult:
+                radius: float = 1.5, kwc: float = 1.0, duration: float | None = None) -> ClosedLoopRun:
     """One closed-loop run on the circle (module docstring).
 
     Parameters
@@ -315,7 +292,12 @@ def closed_loop(feedback: str, gains: Gains, seed: int = 0, *, sensing: Sensing 
 
     Returns
     -------
-    RunResult
+    ClosedLoopRun
+        ``x``: the true state at the control ticks ``t`` (and after the last period unless the
+        run diverged), ``u``: the forces applied after the limiter; ``metrics``: ``max_pos``
+        (m), ``max_psi`` (rad), ``diverged``; ``extra``: ``feedback``, ``gains``, ``seed``,
+        ``err_pos``, ``err_psi`` (tracking errors at the ticks), ``est_err`` (truth - estimate
+        at the control time, EKF runs) and ``est_P`` (its covariance), ``stats`` (replay).
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"feedback must be one of {FEEDBACKS}, got {feedback!r}")
@@ -335,9 +317,11 @@ def closed_loop(feedback: str, gains: Gains, seed: int = 0, *, sensing: Sensing 
     est_err, est_P = [], []
     w_std = np.sqrt(np.asarray(sensing.accel_psd) * GRID)  # per grid interval, white in the limit
     n_done = n_ticks
+    xs, us = [], []
     fb.pose_sample(0, x)
     for i in range(n_ticks):
         k = i * TICK
+        xs.append(x)
         err[i] = math.hypot(x[0] - q1[k, 0], x[1] - q1[k, 1]), abs(x[2] - q1[k, 2])
         if err[i].max() > DIVERGED or not np.all(np.isfinite(x)):
             n_done = i + 1
@@ -352,14 +336,20 @@ def closed_loop(feedback: str, gains: Gains, seed: int = 0, *, sensing: Sensing 
         if feedback == "ekf":
             fb.tekf.set_input(k / GRID, mdl.fast.limit_forces(seen.q, seen.qd, u, p=mdl.p))
         u_plant = mdl.fast.limit_forces(x[:6], mdl.speeds(x)[0], u, p=mdl.p)
+        us.append(u_plant)
         x = _integrate_tick(mdl, fb, x, u_plant, k, w_std, rng)
-    res = RunResult(feedback, gains, seed, ref.t[: (n_done - 1) * TICK + 1: TICK], err[:n_done, 0],
-                    err[:n_done, 1], n_done < n_ticks)
+    else:
+        xs.append(x)  # the state after the last period
+    e_pos, e_psi = err[:n_done, 0], err[:n_done, 1]
+    extra = {"feedback": feedback, "gains": gains, "seed": seed, "err_pos": e_pos, "err_psi": e_psi,
+             "est_err": None, "est_P": None, "stats": {}}
     if est_err:
-        res.est_err, res.est_P = np.array(est_err), np.array(est_P)
         st = fb.tekf.stats
-        res.stats = {"events": st.events, "processed": st.processed, "rollbacks": st.rollbacks}
-    return res
+        extra.update(est_err=np.array(est_err), est_P=np.array(est_P),
+                     stats={"events": st.events, "processed": st.processed, "rollbacks": st.rollbacks})
+    metrics = {"max_pos": float(np.max(e_pos)), "max_psi": float(np.max(e_psi)), "diverged": n_done < n_ticks}
+    return ClosedLoopRun(np.arange(len(xs)) * TICK / GRID, np.array(xs), np.array(us).reshape(-1, 6),
+                         metrics=metrics, extra=extra)
 
 
 def _integrate_tick(mdl: ModelPieces, fb: _Feedback, x: np.ndarray, u: np.ndarray, k: int,
@@ -391,17 +381,17 @@ DELAY_NOTE = (
     "prediction to the control time removes the delay from both.")
 
 
-def _summary(runs: list[RunResult]) -> dict[str, float]:
-    pos = np.array([r.max_pos for r in runs])
-    psi = np.array([r.max_psi for r in runs])
+def _summary(runs: list[ClosedLoopRun]) -> dict[str, float]:
+    pos = np.array([r.metrics["max_pos"] for r in runs])
+    psi = np.array([r.metrics["max_psi"] for r in runs])
     return {"pos_mean": float(pos.mean()), "pos_std": float(pos.std()), "psi_mean": float(psi.mean()),
-            "psi_std": float(psi.std()), "diverged": int(sum(r.diverged for r in runs)), "runs": len(runs)}
+            "psi_std": float(psi.std()), "diverged": int(sum(r.metrics["diverged"] for r in runs)), "runs": len(runs)}
 
 
-def _nees_stats(runs: list[RunResult]) -> dict[str, float]:
+def _nees_stats(runs: list[ClosedLoopRun]) -> dict[str, float]:
     """NEES of the estimate at the control time, pooled over ticks and runs."""
-    err = np.concatenate([r.est_err for r in runs])
-    e = E.nees(err, np.concatenate([r.est_P for r in runs]))
+    err = np.concatenate([r.extra["est_err"] for r in runs])
+    e = E.nees(err, np.concatenate([r.extra["est_P"] for r in runs]))
     lo, hi = E.chi2_bounds(9, 1)
     return {"mean": float(e.mean()), "inside": float(np.mean((e >= lo) & (e <= hi))), "lo": lo, "hi": hi,
             "samples": int(e.size), "pos_rms_mm": float(1e3 * np.sqrt(np.mean(np.sum(err[:, :2] ** 2, axis=1)))),
@@ -473,15 +463,16 @@ def _entries(summ: dict, zj: dict) -> list[Entry]:
     return out
 
 
-def _figures(out_dir: Path, runs: dict, nees_run: RunResult) -> list[dict[str, Any]]:
+def _figures(out_dir: Path, runs: dict, nees_run: ClosedLoopRun) -> list[dict[str, Any]]:
     figs = []
     fig, ax = new_figure(2, 2, width=5.6, height=3.4)
     for col, g in enumerate((LATENCY_GAINS, ZERO_LATENCY_GAINS)):
         for fbk, style in (("late_state", "-"), ("late_errors", "-."), ("late_zero_jerk", "-"), ("ekf", "-"),
                            ("zero_latency", ":")):
             r = runs[(fbk, g)][0]
-            ax[0, col].semilogy(r.t, np.maximum(1e3 * r.err_pos, 1e-3), style, lw=0.8, label=fbk)
-            ax[1, col].semilogy(r.t, np.maximum(1e3 * r.err_psi, 1e-3), style, lw=0.8, label=fbk)
+            e_pos, e_psi = r.extra["err_pos"], r.extra["err_psi"]
+            ax[0, col].semilogy(r.t[:e_pos.size], np.maximum(1e3 * e_pos, 1e-3), style, lw=0.8, label=fbk)
+            ax[1, col].semilogy(r.t[:e_psi.size], np.maximum(1e3 * e_psi, 1e-3), style, lw=0.8, label=fbk)
         ax[0, col].set_title(f"K_P={g.Kp:g}, K_D={g.Kd:g}, 0.24 s latency")
         for row, name in ((0, "position error, mm"), (1, "heading error, mrad")):
             ax[row, col].axhline(10.0, color="k", lw=0.6)
@@ -494,19 +485,19 @@ def _figures(out_dir: Path, runs: dict, nees_run: RunResult) -> list[dict[str, A
                       "errors only (dash-dot, not realizable), late zero-jerk framework output, and the EKF "
                       "predicted to the control time; the zero-latency run dotted; line at 1 cm / 10 mrad; a "
                       "run stops when an error exceeds 0.5."))
-    r = nees_run
+    r, est_err, est_P = nees_run, nees_run.extra["est_err"], nees_run.extra["est_P"]
     fig, ax = new_figure(3, 1, width=5.0, height=3.4)
-    sd = np.sqrt(np.einsum("kii->ki", r.est_P))
+    sd = np.sqrt(np.einsum("kii->ki", est_P))
     t = r.t[: len(sd)]
     for a, (i, name) in zip(ax[:2], ((0, "x error, mm"), (2, "psi error, mrad"))):
-        a.plot(t, 1e3 * r.est_err[:, i], lw=0.6, label="truth - estimate")
+        a.plot(t, 1e3 * est_err[:, i], lw=0.6, label="truth - estimate")
         a.plot(t, 2e3 * sd[:, i], "k", lw=0.6, label="+-2 sigma")
         a.plot(t, -2e3 * sd[:, i], "k", lw=0.6)
         a.set_ylim(-8e3 * np.median(sd[:, i]), 8e3 * np.median(sd[:, i]))  # the start is off scale
         a.set_xlabel("t, s")
         a.set_ylabel(name)
         a.legend(fontsize=7)
-    e = E.nees(r.est_err, r.est_P)
+    e = E.nees(est_err, est_P)
     lo, hi = E.chi2_bounds(9, 1)
     ax[2].semilogy(t, e, lw=0.5)
     for v, c in ((lo, "k"), (hi, "k"), (9.0, "r")):
@@ -514,7 +505,7 @@ def _figures(out_dir: Path, runs: dict, nees_run: RunResult) -> list[dict[str, A
     ax[2].set_xlabel("t, s")
     ax[2].set_ylabel("NEES (9 states)")
     figs.append(_save(out_dir, "ekf_consistency", fig,
-                      f"EKF estimate at the control time (poses 0.24 s late, K_P={r.gains.Kp:g}, K_D={r.gains.Kd:g}): "
+                      f"EKF estimate at the control time (poses 0.24 s late, K_P={r.extra['gains'].Kp:g}, K_D={r.extra['gains'].Kd:g}): "
                       "error with its 2-sigma band, and NEES with the chi-square(9) 95 % interval."))
     return figs
 
@@ -573,10 +564,10 @@ def run(out_dir: Path | str, quick: bool = False) -> dict[str, Any]:
     configs = [(f, g) for g in (LATENCY_GAINS, ZERO_LATENCY_GAINS) for f in FEEDBACKS]
     runs = {c: [closed_loop(c[0], c[1], s, sensing=sensing, mdl=mdl, ekf=ekf) for s in seeds] for c in configs}
     summ = {c: _summary(r) for c, r in runs.items()}
-    ekf_runs = [r for c, rs in runs.items() if c[0] == "ekf" for r in rs if r.est_err is not None]
+    ekf_runs = [r for c, rs in runs.items() if c[0] == "ekf" for r in rs if r.extra["est_err"] is not None]
     nees = _nees_stats(ekf_runs)
     zj, zj_md = _zero_jerk_table(sensing)
-    replay = ekf_runs[0].stats if ekf_runs else {}
+    replay = ekf_runs[0].extra["stats"] if ekf_runs else {}
     figures = _figures(out, runs, runs[("ekf", LATENCY_GAINS)][0])
     tables = {"EKF latency compensation (0.24 s), 1.5 m circle": _results_table(summ, nees, replay),
               "Zero-jerk filter of the sensing framework vs Table II": zj_md}
