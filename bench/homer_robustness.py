@@ -9,7 +9,7 @@ Times, side by side:
 * the full study: 30 combinations x ``--runs`` runs, the compiled period iterated with
   ``mapaccum`` over the 45-s horizon and mapped over runs (``--threads``);
 * the same loop written step by step in Python over the runtime's API
-  (:meth:`runtime.simulate.ClosedLoop.simulate_python`) on ``--python-runs`` runs, scaled to
+  (:meth:`runtime.closed_loop.ClosedLoop.simulate_python`) on ``--python-runs`` runs, scaled to
   the study's run count.
 
 Timings only; nothing here asserts. The machine is shared: repeat for stable numbers.

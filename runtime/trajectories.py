@@ -52,18 +52,18 @@ Truncation = Literal["consistent", "naive", "none"]
 # --------------------------------------------------------------------------- checks
 
 
-def _time_grid(duration: float, dt: float | None, t: ArrayLike | None) -> FloatArray:
-    """Explicit times ``t``, or a uniform grid ``0, dt, ..`` reaching ``duration``."""
+def _time_grid(duration: float, Ts: float | None, t: ArrayLike | None) -> FloatArray:
+    """Explicit times ``t``, or a uniform grid ``0, Ts, ..`` reaching ``duration``."""
     if t is not None:
-        if dt is not None:
-            raise ValueError("give either dt or t, not both")
+        if Ts is not None:
+            raise ValueError("give either Ts or t, not both")
         tt = finite_array("t", t)
         if tt.ndim != 1 or tt.size == 0:
             raise ValueError(f"t must be a non-empty 1-D array, got shape {tt.shape}")
         if np.any(np.diff(tt) <= 0.0):
             raise ValueError("t must be strictly increasing")
         return tt
-    step = positive("dt", 0.01 if dt is None else dt)
+    step = positive("Ts", 0.01 if Ts is None else Ts)
     n = int(np.ceil(duration / step - 1e-9))
     return np.arange(n + 1) * step
 
@@ -450,7 +450,7 @@ def circle(
     start_angle: float = 0.0,
     direction: int = 1,
     accel: Literal["tangential", "total"] = "tangential",
-    dt: float | None = None,
+    Ts: float | None = None,
     t: ArrayLike | None = None,
 ) -> Trajectory:
     """One revolution on a circle, heading toward the centre, rest to rest.
@@ -478,7 +478,7 @@ def circle(
         or the total translational acceleration. For "total" the cruise speed is
         capped so the centripetal part uses at most ``a / sqrt(2)`` and the
         tangential acceleration gets what is left, ``sqrt(a^2 - v^4 / r^2)``.
-    dt, t : optional
+    Ts, t : optional
         Uniform step of a grid from 0 past the end (default 0.01 s), or explicit times.
 
     Returns
@@ -501,7 +501,7 @@ def circle(
     elif accel != "tangential":
         raise ValueError(f"accel must be 'tangential' or 'total', got {accel!r}")
     prof = trapezoid_profile(2.0 * np.pi * r, v_max, a_max)
-    tt = _time_grid(prof.duration, dt, t)
+    tt = _time_grid(prof.duration, Ts, t)
     s, sd, sdd = prof.evaluate(tt)
     phi, phid, phidd = phi0 + direction * s / r, direction * sd / r, direction * sdd / r
     cp, sp = np.cos(phi), np.sin(phi)
@@ -552,12 +552,12 @@ def _one_axis(
     a_lim: float,
     a_phys: float,
     perturbation: Sinusoid | None,
-    dt: float | None,
+    Ts: float | None,
     t: ArrayLike | None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, dict[str, float]]:
     """Samples of a (possibly perturbed) trapezoid of ``length``; ``a_phys`` is unscaled."""
     prof = trapezoid_profile(length, v_lim, a_lim)
-    tt = _time_grid(prof.duration, dt, t)
+    tt = _time_grid(prof.duration, Ts, t)
     info = _profile_info(prof)
     if perturbation is None:
         return (tt, *prof.evaluate(tt), info)
@@ -574,7 +574,7 @@ def line(
     angle: float = 0.0,
     start: ArrayLike = (0.0, 0.0, 0.0),
     perturbation: Sinusoid | None = None,
-    dt: float | None = None,
+    Ts: float | None = None,
     t: ArrayLike | None = None,
 ) -> Trajectory:
     """Straight line at constant heading, trapezoidal speed (translational tuning, Ch. VI).
@@ -593,7 +593,7 @@ def line(
         Start pose ``[x, y, psi]``; ``psi`` stays constant.
     perturbation : Sinusoid, optional
         Eq. 7.1 sinusoid along the path on the cruise (Ch. VII).
-    dt, t : optional
+    Ts, t : optional
         Uniform step of a grid from 0 past the end (default 0.01 s), or explicit times.
 
     Returns
@@ -608,7 +608,7 @@ def line(
     lim = limits.scaled(kwc)
     th = float(finite_array("angle", angle))
     e = np.array([np.cos(th), np.sin(th), 0.0])
-    tt, s, sd, sdd, info = _one_axis(distance, lim.v, lim.a, limits.a, perturbation, dt, t)
+    tt, s, sd, sdd, info = _one_axis(distance, lim.v, lim.a, limits.a, perturbation, Ts, t)
     return _affine(tt, s, sd, sdd, _start_pose(start), e, info)
 
 
@@ -619,7 +619,7 @@ def spin(
     limits: Limits,
     start: ArrayLike = (0.0, 0.0, 0.0),
     perturbation: Sinusoid | None = None,
-    dt: float | None = None,
+    Ts: float | None = None,
     t: ArrayLike | None = None,
 ) -> Trajectory:
     """Pure spin in place by ``angle`` (rad, either sign), trapezoidal rate (Ch. VI).
@@ -632,5 +632,5 @@ def spin(
         raise ValueError("spin angle must be non-zero")
     lim = limits.scaled(kwc)
     e = np.array([0.0, 0.0, np.sign(ang)])
-    tt, s, sd, sdd, info = _one_axis(abs(ang), lim.w, lim.alpha, limits.alpha, perturbation, dt, t)
+    tt, s, sd, sdd, info = _one_axis(abs(ang), lim.w, lim.alpha, limits.alpha, perturbation, Ts, t)
     return _affine(tt, s, sd, sdd, _start_pose(start), e, info)

@@ -91,7 +91,7 @@ def test_trapezoid_boundary_between_cases_is_continuous():
 @pytest.mark.parametrize("kwc", [0.5, 0.75, 1.0, 1.4])
 @pytest.mark.parametrize("radius", [1.5, 1.0, 0.2])  # 0.2 m: the angular limits bind
 def test_circle_respects_scaled_limits(kwc, radius):
-    c = tr.circle(radius, kwc, dt=0.005, limits=TABLE_I)
+    c = tr.circle(radius, kwc, Ts=0.005, limits=TABLE_I)
     lim = TABLE_I.scaled(kwc)
     pk = c.peaks()
     assert pk["v"] <= lim.v + TINY and pk["w"] <= lim.w + TINY and pk["alpha"] <= lim.alpha + TINY
@@ -105,11 +105,11 @@ def test_circle_respects_scaled_limits(kwc, radius):
 
 
 def test_circle_total_acceleration_mode():
-    c = tr.circle(1.0, 1.0, accel="total", dt=0.005, limits=TABLE_I)
+    c = tr.circle(1.0, 1.0, accel="total", Ts=0.005, limits=TABLE_I)
     pk = c.peaks()
     assert pk["a"] <= TABLE_I.a + TINY
     # the tangential mode at r = 1 m exceeds the total bound (centripetal on top)
-    assert tr.circle(1.0, 1.0, dt=0.005, limits=TABLE_I).peaks()["a"] > 1.1 * TABLE_I.a
+    assert tr.circle(1.0, 1.0, Ts=0.005, limits=TABLE_I).peaks()["a"] > 1.1 * TABLE_I.a
 
 
 def test_circle_thesis_case_duration():
@@ -197,7 +197,7 @@ def test_sinusoid_frequency_and_amplitude_before_truncation():
 
 def test_consistent_truncation_is_the_double_integral_of_its_acceleration():
     dt = 1e-3
-    cons, naive = _line(Sinusoid(F, A, "consistent"), dt=dt), _line(Sinusoid(F, A, "naive"), dt=dt)
+    cons, naive = _line(Sinusoid(F, A, "consistent"), Ts=dt), _line(Sinusoid(F, A, "naive"), Ts=dt)
     # both carry the same truncated acceleration, within the physical limit
     np.testing.assert_allclose(cons.q1dd, naive.q1dd, rtol=0.0, atol=1e-13)
     assert cons.peaks()["a"] == pytest.approx(TABLE_I.a, rel=1e-12)
@@ -217,7 +217,7 @@ def test_consistent_truncation_is_the_double_integral_of_its_acceleration():
     assert np.abs(v_n - naive.q1d[win, 0]).max() > 1e-2
     assert np.abs(x_n - naive.q1[win, 0]).max() > 5e-3
     # the consistent reference rejoins the nominal after whole periods and ends at rest
-    nominal = _line(dt=dt)
+    nominal = _line(Ts=dt)
     after = cons.t >= cons.info["t_off"]
     np.testing.assert_allclose(cons.q1[after], nominal.q1[after], atol=1e-12)
     assert cons.q1[-1, 0] == pytest.approx(12.0) and cons.q1d[-1, 0] == 0.0
@@ -237,7 +237,7 @@ def test_consistent_matches_plain_sinusoid_when_nothing_is_clipped():
 
 
 def test_spin_perturbation_uses_angular_limits():
-    sp = tr.spin(20.0, 0.75, perturbation=Sinusoid(0.5, 0.1, periods=3), dt=1e-3, limits=TABLE_I)
+    sp = tr.spin(20.0, 0.75, perturbation=Sinusoid(0.5, 0.1, periods=3), Ts=1e-3, limits=TABLE_I)
     assert sp.peaks()["alpha"] == pytest.approx(TABLE_I.alpha, rel=1e-12)
     assert sp.info["t_off"] - sp.info["t_on"] == pytest.approx(6.0)
     assert sp.peaks()["w"] <= TABLE_I.w
@@ -246,7 +246,7 @@ def test_spin_perturbation_uses_angular_limits():
 def test_sinusoid_reports_peak_speed():
     # Fig. 19 itself goes above the speed limit untruncated: 0.171 + A w = 0.2338 m/s
     assert _line(Sinusoid(F, A, "naive")).info["v_max_perturbed"] == pytest.approx(0.171 + A * np.pi)
-    cons = _line(Sinusoid(F, A), dt=1e-3)
+    cons = _line(Sinusoid(F, A), Ts=1e-3)
     assert cons.info["v_max_perturbed"] == pytest.approx(cons.peaks()["v"], rel=1e-6)
     assert cons.peaks()["v"] < 0.171 + A * np.pi - 0.03  # clipping cuts the velocity swing
 
@@ -271,7 +271,7 @@ def test_sinusoid_rejections():
 
 
 def test_sample_against_scipy_bpoly_oracle():
-    c = tr.circle(1.0, dt=0.2, limits=TABLE_I)  # coarse, so the interpolant really interpolates
+    c = tr.circle(1.0, Ts=0.2, limits=TABLE_I)  # coarse, so the interpolant really interpolates
     tq = _random_times(c.t[-1], 300, seed=3)
     s = c.sample(tq)
     for k in range(3):
@@ -282,7 +282,7 @@ def test_sample_against_scipy_bpoly_oracle():
 
 
 def test_sample_is_exact_at_knots_and_close_to_closed_form():
-    c = tr.circle(1.5, dt=0.04, limits=TABLE_I)  # 25 Hz grid
+    c = tr.circle(1.5, Ts=0.04, limits=TABLE_I)  # 25 Hz grid
     s = c.sample(c.t)
     for a, b in ((s.q1, c.q1), (s.q1d, c.q1d), (s.q1dd, c.q1dd)):
         np.testing.assert_array_equal(a, b)
@@ -306,7 +306,7 @@ def test_sample_reproduces_cubic_motion_exactly():
 
 
 def test_sample_extrapolation():
-    c = tr.line(1.0, dt=0.05, limits=TABLE_I)
+    c = tr.line(1.0, Ts=0.05, limits=TABLE_I)
     with pytest.raises(ValueError, match="outside"):
         c.sample([-0.1])
     out = c.sample([-0.5, c.t[-1] + 3.0], extrapolate="hold")
@@ -332,9 +332,9 @@ def test_sample_extrapolation():
         lambda: tr.circle(1.0, centre=(0.0, np.inf), limits=TABLE_I),
         lambda: tr.circle(1.0, direction=0, limits=TABLE_I),
         lambda: tr.circle(1.0, accel="radial", limits=TABLE_I),
-        lambda: tr.circle(1.0, dt=-0.01, limits=TABLE_I),
+        lambda: tr.circle(1.0, Ts=-0.01, limits=TABLE_I),
         lambda: tr.circle(1.0, t=[0.0, 0.0, 1.0], limits=TABLE_I),
-        lambda: tr.circle(1.0, dt=0.01, t=[0.0, 1.0], limits=TABLE_I),
+        lambda: tr.circle(1.0, Ts=0.01, t=[0.0, 1.0], limits=TABLE_I),
         lambda: tr.line(-1.0, limits=TABLE_I),
         lambda: tr.line(1.0, start=(0.0, 0.0), limits=TABLE_I),
         lambda: tr.spin(0.0, limits=TABLE_I),

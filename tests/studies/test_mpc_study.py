@@ -252,7 +252,7 @@ def test_homer_reduced_model_recovers_caster_rates(homer):
 def test_homer_mpc_keeps_voltage_limits_and_constraint_drift(homer):
     hf = S.homer_functions(homer)
     N = 8
-    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS, limits=LIMITS)
+    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, Ts=S.HOMER_TS, limits=LIMITS)
     traj = traj.sample(traj.t[:115])  # acceleration to the cruise speed: the limits bind
     ref = S.homer_reference(homer, traj, hf, extra=N + 1)
     n = traj.t.size

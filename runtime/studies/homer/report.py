@@ -240,7 +240,7 @@ class _Builder:
         st, T = self.st, 0.02
         kwcs = (st.value("experiment.kwc_0_5"), st.value("experiment.kwc_0_75"), st.value("experiment.kwc_1_0"))
         radius, n = st.value("experiment.circle_radius"), (3 if self.quick else int(st.value("experiment.runs")))
-        horizon = max(tr.circle(radius, k, dt=1.0, limits=LIMITS).info["t_end"] for k in kwcs)
+        horizon = max(tr.circle(radius, k, Ts=1.0, limits=LIMITS).info["t_end"] for k in kwcs)
         trajs = [st.circle(radius, k, T, horizon) for k in kwcs]
         pid = st.gains_pid()
         laws = {"pd": dict(Kp=st.value("pd_hardware.Kp"), Kd=st.value("pd_hardware.Kd")), "pid": pid}
@@ -324,8 +324,8 @@ class _Builder:
         """Ziegler-Nichols in simulation for the line and the spin, three plant/drive variants."""
         st = self.st
         T = 1.0 / st.value("pid.f")
-        line = tr.line(2.0, 1.0, dt=1.0, limits=LIMITS)
-        spin = tr.spin(2 * np.pi, 1.0, dt=1.0, limits=LIMITS)
+        line = tr.line(2.0, 1.0, Ts=1.0, limits=LIMITS)
+        spin = tr.spin(2 * np.pi, 1.0, Ts=1.0, limits=LIMITS)
         motions = {"xy": (line, 0), "psi": (spin, 2)}
         variants = {"force": ("force", 0), "backemf": ("voltage_open", 0), "backemf_delay": ("voltage_open", 1)}
         found: dict = {}
@@ -432,7 +432,7 @@ class _Builder:
         results: dict = {}
         for axis, make, length, comp, vlim in (("xy", tr.line, 3.0, 0, st.value("table1.velocity")),
                                                ("psi", tr.spin, 2 * np.pi, 1, st.value("table1.angular_velocity"))):
-            base = make(length, kwc, dt=1.0)
+            base = make(length, kwc, Ts=1.0)
             grid = st.grid(base.info["t_end"], T)
             cases = [(0.0, 0.0, "consistent")]
             for trunc in ("consistent", "naive"):
@@ -440,7 +440,7 @@ class _Builder:
                     for f in freqs:
                         sin = tr.Sinusoid(f, A, truncation=trunc)
                         try:
-                            probe = make(length, kwc, perturbation=sin, dt=1.0 / (40 * f))
+                            probe = make(length, kwc, perturbation=sin, Ts=1.0 / (40 * f))
                         except ValueError:
                             continue  # not a whole period in the cruise
                         if probe.info["v_max_perturbed"] <= vlim * (1 + 1e-9):

@@ -149,7 +149,7 @@ class HomerStudy:
 
     def circle(self, radius: float, kwc: float, Ts: float, horizon: float | None = None) -> tr.Trajectory:
         """Circle with heading to the centre; sampled at the control instants (plus settling)."""
-        T_end = tr.circle(radius, kwc, dt=1.0, limits=LIMITS).info["t_end"]
+        T_end = tr.circle(radius, kwc, Ts=1.0, limits=LIMITS).info["t_end"]
         return tr.circle(radius, kwc, t=self.grid(horizon or T_end, Ts), limits=LIMITS)
 
     def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], Ts: float,

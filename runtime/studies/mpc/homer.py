@@ -237,7 +237,7 @@ def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFun
 def _homer_case(model: GeneratedModel, hf: HomerFunctions, kwc: float, horizon: int,
                 fraction: float = 1.0) -> tuple[Reference, int]:
     """Reference and step count for the 1 m circle at ``kwc`` (its first ``fraction``)."""
-    traj = tr.circle(1.0, kwc, dt=HOMER_TS, limits=LIMITS)
+    traj = tr.circle(1.0, kwc, Ts=HOMER_TS, limits=LIMITS)
     if fraction < 1.0:  # e.g. the first quarter turn: acceleration and part of the cruise
         traj = traj.sample(traj.t[: max(60, int(traj.t.size * fraction))])
     n = traj.t.size + 10  # past the end: the final pose held at rest
