@@ -334,7 +334,7 @@ class _Builder:
         for axis, (proto, comp) in motions.items():
             t_end = proto.info["t_end"]
             traj = (tr.line if axis == "xy" else tr.spin)(2.0 if axis == "xy" else 2 * np.pi, 1.0,
-                                                         t=T * np.arange(int((t_end + tail) / T) + 1))
+                                                         t=T * np.arange(int((t_end + tail) / T) + 1), limits=LIMITS)
             rest = traj.t > t_end + 0.5
             for var, (drive, L) in variants.items():
                 def rates(gains, drive=drive, L=L, traj=traj, comp=comp, rest=rest):
@@ -432,7 +432,7 @@ class _Builder:
         results: dict = {}
         for axis, make, length, comp, vlim in (("xy", tr.line, 3.0, 0, st.value("table1.velocity")),
                                                ("psi", tr.spin, 2 * np.pi, 1, st.value("table1.angular_velocity"))):
-            base = make(length, kwc, Ts=1.0)
+            base = make(length, kwc, Ts=1.0, limits=LIMITS)
             grid = st.grid(base.info["t_end"], T)
             cases = [(0.0, 0.0, "consistent")]
             for trunc in ("consistent", "naive"):
@@ -440,7 +440,7 @@ class _Builder:
                     for f in freqs:
                         sin = tr.Sinusoid(f, A, truncation=trunc)
                         try:
-                            probe = make(length, kwc, perturbation=sin, Ts=1.0 / (40 * f))
+                            probe = make(length, kwc, perturbation=sin, Ts=1.0 / (40 * f), limits=LIMITS)
                         except ValueError:
                             continue  # not a whole period in the cruise
                         if probe.info["v_max_perturbed"] <= vlim * (1 + 1e-9):
@@ -449,7 +449,7 @@ class _Builder:
             for case in cases:
                 f, A, trunc = case
                 pert = tr.Sinusoid(f, A, truncation=trunc) if A > 0 else None
-                traj = make(length, kwc, perturbation=pert, t=grid)
+                traj = make(length, kwc, perturbation=pert, t=grid, limits=LIMITS)
                 for i in range(n):
                     trajs.append(traj)
                     runs.append(Run(**gains, sigma=st.sigma, seed=(3, i)))
