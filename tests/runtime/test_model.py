@@ -50,8 +50,11 @@ def test_outputs_are_fresh_arrays_in_natural_shapes(leonard):
     F, G = leonard.linear_model()
     assert F.shape == (5, 5) and G.shape == (2 * 0 + 5, 2)
     assert isinstance(leonard.kinetic_energy(Q, QD), float)
-    # the row-major numpy matrix reaches CasADi in the right order: A qd = 0 on the manifold
-    assert abs(leonard.constraint_matrix(Q) @ QD) < 1e-15
+    # the row-major numpy matrix reaches CasADi in the right order: A qd = 0 on the manifold, to
+    # the rounding of QD[0] (five operations, <= 5 eps relative) and of the 3-term dot product
+    # (<= 3 eps of sum |A_j qd_j|); a transposed or misordered A misses by O(1)
+    A = leonard.constraint_matrix(Q)
+    assert np.all(np.abs(A @ QD) <= 8 * np.finfo(float).eps * (np.abs(A) @ np.abs(QD)))
 
 
 def test_batch_equals_single_calls(leonard):
