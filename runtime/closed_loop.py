@@ -201,7 +201,7 @@ class ClosedLoop:
     law : {'pid', 'pd'}
         ``pid_control`` (``Ki = 0`` gives exactly the PD law) or ``pd_control``. The
         integral is the running *sum* of sampled errors, ``ei_k = sum_{j<=k} e_j``, so ``Ki``
-        is a per-sample gain as in HOMER's eq. 6.11 (continuous equivalent ``Ki / T``).
+        is a per-sample gain as in HOMER's eq. 6.11 (continuous equivalent ``Ki / Ts``).
     limiter : bool
         Pass commands through ``limit_forces`` when the model has it.
     error_groups : sequence of sequences of int, optional
