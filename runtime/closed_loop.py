@@ -566,7 +566,7 @@ class ClosedLoop:
 
 
     # ------------------------------------------------------------------ reference implementation
-    def simulate_python(self, q0, reference, run: Run, *, Ts: float, nu0=None) -> dict:
+    def simulate_python(self, q0, reference, run: Run, *, Ts: float, nu0=None) -> ClosedLoopRun:
         """The same loop written step by step in Python over the runtime's API (slow).
 
         Every period calls the generated functions one at a time through
@@ -576,9 +576,10 @@ class ClosedLoop:
 
         Returns
         -------
-        dict
-            ``t`` (K,), ``e``, ``ed`` (K, k), ``u`` (K, n_u), ``saturated`` (K,), ``q``, ``qd``
-            (K, n_q) and ``z_final`` (n_z,).
+        ClosedLoopRun
+            ``t`` (K + 1,), ``x`` the plant state ``[q; nu]`` (K + 1, n_z), ``u`` the input that
+            acted (K, n_u); ``extra``: ``e``, ``ed`` (K, k) true errors, ``saturated`` (K,),
+            ``q``, ``qd`` (K, n_q) at the instants ``t_k``, ``k < K``.
         """
         m, pl, k = self.model, self.plant, self.k
         R = as_samples("simulate_python: reference", reference, 3 * k)
@@ -590,7 +591,9 @@ class ClosedLoop:
         W = np.random.default_rng(run.seed).standard_normal((R.shape[0], 2 * k))
         ei, L, h = np.zeros(k), run.latency_steps, Ts / self.substeps
         log = {n: [] for n in ("e", "ed", "u", "saturated", "q", "qd")}
+        zs = []
         for j, r in enumerate(R):
+            zs.append(z)
             q, nu = z[:pl.n_q], z[pl.n_q:]
             qd = pl.speeds_numeric(q, nu, pp)
             onboard = np.r_[q[k:], qd[k:]]
@@ -611,11 +614,10 @@ class ClosedLoop:
             for name, v in (("e", q[:k] - r[:k]), ("ed", nu - r[k:2 * k]), ("u", u_act), ("saturated", sat),
                             ("q", q), ("qd", qd)):
                 log[name].append(v)
-            for _ in range(self.substeps):
-                z = pl.rk4(z, u_act, pp, h, 1)
+            z = pl.rk4(z, u_act, pp, h, self.substeps)
         out = {n: np.array(v) for n, v in log.items()}
-        out.update(t=Ts * np.arange(R.shape[0]), z_final=z)
-        return out
+        u_act = out.pop("u")
+        return ClosedLoopRun(Ts * np.arange(R.shape[0] + 1), np.array(zs + [z]), u_act, extra=out)
 
     def _drive_np(self, drive, q, qd, qc, qdc, u, pp, pc):
         m, lim = self.model, self._limit is not None

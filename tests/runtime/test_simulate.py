@@ -234,13 +234,13 @@ def test_assembly_equals_python_loop(homer, loop, run):
     q0 = np.r_[0.31 if run.Kp < 80 else 0.8, 0.0, 0.0, 0.3, 1.0, -0.5]
     res = loop.simulate(q0, ref, [run], Ts=T, trace=True)
     py = loop.simulate_python(q0, ref, run, Ts=T)
-    np.testing.assert_allclose(res.trace["u"][0], py["u"], rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(res.trace["e"][0], py["e"], atol=1e-12)
-    np.testing.assert_array_equal(res.trace["saturated"][0], py["saturated"])
-    np.testing.assert_allclose(res.final[0, :9], py["z_final"], atol=1e-12)
-    V = np.array([homer.motor_voltage(q, qd, u) for q, qd, u in zip(py["q"], py["qd"], py["u"])])
+    np.testing.assert_allclose(res.trace["u"][0], py.u, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(res.trace["e"][0], py.extra["e"], atol=1e-12)
+    np.testing.assert_array_equal(res.trace["saturated"][0], py.extra["saturated"])
+    np.testing.assert_allclose(res.final[0, :9], py.x[-1], atol=1e-12)
+    V = np.array([homer.motor_voltage(q, qd, u) for q, qd, u in zip(py.extra["q"], py.extra["qd"], py.u)])
     vmax = homer.param("V_max")
-    on = py["saturated"]
+    on = py.extra["saturated"]
     assert np.all(np.abs(V) <= vmax * (1 + 1e-12))
     np.testing.assert_allclose(np.abs(V[on]).max(axis=1), vmax, rtol=1e-12)  # on the limit when flagged
     if run.Kp == 80.0:
@@ -355,9 +355,9 @@ def test_long_horizons_nest_the_mapaccum(loop):
     res = loop.simulate(q0, ref, [run], Ts=T, trace=True)
     py = loop.simulate_python(q0, ref, run, Ts=T)
     assert res.trace["e"].shape == (1, K, 3)
-    np.testing.assert_allclose(res.trace["e"][0], py["e"], atol=1e-12)
-    np.testing.assert_allclose(res.final[0, :9], py["z_final"], atol=1e-12)
-    assert res.error_max[0, 0] == pytest.approx(np.hypot(py["e"][:, 0], py["e"][:, 1]).max(), rel=1e-12)
+    np.testing.assert_allclose(res.trace["e"][0], py.extra["e"], atol=1e-12)
+    np.testing.assert_allclose(res.final[0, :9], py.x[-1], atol=1e-12)
+    assert res.error_max[0, 0] == pytest.approx(np.hypot(py.extra["e"][:, 0], py.extra["e"][:, 1]).max(), rel=1e-12)
 
 
 def test_executor_runs_chunks(loop):
