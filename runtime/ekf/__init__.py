@@ -40,6 +40,7 @@ from .replay import Estimate, ReplayStats, TimestampedEKF
 from .zero_jerk import ZeroJerkFilter, zero_jerk_model, zero_jerk_psd
 
 __all__ = [
+    "JIT_FLAGS",
     "Sensor",
     "Update",
     "ContinuousDiscreteEKF",

@@ -100,13 +100,12 @@ equilibration), :mod:`.controller` (:class:`LTVMPC`), :mod:`.runner`
 
 from __future__ import annotations
 
-# private helpers are re-exported too: other modules build on the QP layout and stage function
-# flake8: noqa: F401
 from runtime.closed_loop import ClosedLoopRun
 
 from .controller import (_ACCEPT, _INACCURATE, LTVMPC, STATUS_NONFINITE_MODEL, MPCStats,
                          StageData, status_name)
 from runtime.casadi_tools import function_dims as _function_dims
+from runtime.validation import as_bound as _as_bound
 from runtime.casadi_tools import symbol_type as _symbol_type
 
 from .discretization import (_EXPM_HEADROOM, _EXPM_MIN_NORM, _EXPM_TOL, _compiled_map,
@@ -130,3 +129,10 @@ __all__ = [
     "status_name",
     "STATUS_NONFINITE_MODEL",
 ]
+
+# Internals importable from runtime.mpc as before the split (code generation for the controller
+# builds on the QP layout, the patterns and the stage function).
+INTERNALS = (_ACCEPT, _INACCURATE, _function_dims, _symbol_type, _EXPM_HEADROOM, _EXPM_MIN_NORM,
+             _EXPM_TOL, _compiled_map, _constraint_dims, _expm_plan, _zoh_blocks, _blocks,
+             _constraint_pattern, _cost_pattern, _csc_from_entries, _dense_blocks, _entry_weights,
+             _Layout, _limit_scaling, _pattern, _ruiz, _shift_maps, _padded, _as_bound)
