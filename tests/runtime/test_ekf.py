@@ -52,7 +52,10 @@ def test_reduced_dynamics_respect_constraint_and_forward_dynamics(homer):
         x, u = rng.standard_normal(9), 20 * rng.standard_normal(6)
         qd = homer.speeds(x)[0]
         A = np.array(A_f(x[:6], homer.p))
-        np.testing.assert_allclose(A @ qd, 0.0, atol=1e-12)
+        # the dependent speeds come from a backward-stable 3x3 solve: |A qd| is rounding of
+        # size eps cond(A_d) |A| |qd| (constant 32 for the solve, products and sums)
+        bound = 32 * np.finfo(float).eps * np.linalg.cond(A[:, 3:]) * (np.abs(A) @ np.abs(qd))
+        assert np.all(np.abs(A @ qd) <= bound)
         np.testing.assert_array_equal(qd[:3], x[6:])
         xdot = np.array(homer.f(x, u)).ravel()
         np.testing.assert_allclose(xdot[:6], qd, rtol=1e-13, atol=1e-13)
