@@ -115,8 +115,8 @@ def test_example_matches_python_controller(lane_change):
     rows = [l.split() for l in lines[:-1]]
     z = np.array([[float(v) for v in r[3:8]] for r in rows])
     u = np.array([[float(v) for v in r[8:10]] for r in rows[:-1]])
-    assert [r[10] for r in rows[:-1]] == [status_name(s) for s in py.status]
-    assert [int(r[11]) for r in rows[:-1]] == py.iterations.tolist()  # the same OSQP path
+    assert [r[10] for r in rows[:-1]] == py.status
+    assert [int(r[11]) for r in rows[:-1]] == py.extra["iterations"].tolist()  # the same OSQP path
     assert not py.fallback.any() and all(r[12] == "0" for r in rows[:-1])
     tol_u, tol_x = solver_tolerance(mpc)
     assert tol_u < 5.0  # the bound means something against +-24 V
@@ -180,7 +180,7 @@ def test_homer_voltage_rows_replay(tmp_path):
     homer = runtime.load("homer")
     hf = S.homer_functions(homer)
     horizon = 8
-    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, dt=S.HOMER_TS, limits=LIMITS)
+    traj = tr.circle(1.0, S.AGGRESSIVE_KWC, Ts=S.HOMER_TS, limits=LIMITS)
     traj = traj.sample(traj.t[:115])  # the acceleration: the voltage rows bind
     ref = S.homer_reference(homer, traj, hf, extra=horizon + 1)
     n = traj.t.size
@@ -191,7 +191,7 @@ def test_homer_voltage_rows_replay(tmp_path):
     py = run_closed_loop(make(), rk4_step(hf.f, S.HOMER_TS, 4), ref.x[0], n, ref.x, ref.u)
     mpc = make()
     u_c, info_c, allocs = _replay(mpc, tmp_path / "homer", py.x[:n], ref.x, ref.u)
-    info_py = list(zip(py.status.tolist(), py.iterations.tolist(), py.fallback.astype(int)))
+    info_py = list(zip(py.extra["status_val"].tolist(), py.extra["iterations"].tolist(), py.fallback.astype(int)))
     _assert_same_steps(u_c, info_c, py.u, info_py, solver_tolerance(mpc)[0])
     volts = np.array([np.asarray(hf.voltage(x, u)).ravel() for x, u in zip(py.x, py.u)])
     assert np.abs(volts).max() > hf.V_max - 1e-3  # the constraint rows were active

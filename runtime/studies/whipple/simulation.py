@@ -2,14 +2,16 @@
 
 The accelerations come from ``forward_dynamics`` (they satisfy the differentiated constraints),
 so the holonomic residual ``f(q)`` and the nonholonomic ``A(q) qd`` only drift by integration
-error; both are monitored, with the total energy ``T + V``. Kept small and self-contained here
-(a shared plant/integrator module will serve it later).
+error; both are monitored, with the total energy ``T + V``. The integrator is
+:func:`runtime.plant.rk4`, the dependent speeds of the start :func:`runtime.plant.full_speeds`.
 """
 
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+
+from runtime.plant import full_speeds, rk4
 
 
 def _step(model, h: float, substeps: int) -> ca.Function:
@@ -25,13 +27,7 @@ def _step(model, h: float, substeps: int) -> ca.Function:
     def rhs(xx):
         return ca.vertcat(xx[n:], fd(xx[:n], xx[n:], u, p))
 
-    xn = x
-    for _ in range(substeps):
-        k1 = rhs(xn)
-        k2 = rhs(xn + h / 2 * k1)
-        k3 = rhs(xn + h / 2 * k2)
-        k4 = rhs(xn + h * k3)
-        xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn = rk4(rhs, x, h, substeps)
     q, qd = xn[:n], xn[n:]
     monitor = ca.vertcat(ca.norm_inf(f(q, p)), ca.norm_inf(A(q, p) @ qd), T(q, qd, p) + V(q, p))
     return ca.Function("bicycle_step", [x, u, p], [xn, monitor])
@@ -64,11 +60,11 @@ def initial_state(model, v: float, lean: float = 0.0, lean_rate: float = 0.5, st
     qd = np.zeros(len(coords))
     qd[ind] = [{"phi": lean_rate, "th_R": -v / par["r_R"], "delta": steer_rate}[coords[i]] for i in ind]
     Am = model.constraint_matrix(q, p=pv)
-    qd[rest] = np.linalg.solve(Am[:, rest], -Am[:, ind] @ qd[ind])
+    qd = full_speeds(Am, qd[ind], ind, rest)
     return np.r_[q, qd]
 
 
-def lean_run(model, v: float, duration: float = 8.0, period: float = 0.01, substeps: int = 5,
+def lean_run(model, v: float, duration: float = 8.0, Ts: float = 0.01, substeps: int = 5,
              lean: float = 0.0, lean_rate: float = 0.5, steer_rate: float = 0.0, p: dict | None = None) -> dict:
     """Coast (no inputs) from a perturbed upright state at speed ``v``.
 
@@ -76,18 +72,18 @@ def lean_run(model, v: float, duration: float = 8.0, period: float = 0.01, subst
     -------
     dict
         ``t``, ``q``, ``qd``, ``phi``, ``delta``, ``holonomic`` = |f(q)|, ``nonholonomic`` = |A qd|,
-        ``energy`` = T + V, sampled every ``period``.
+        ``energy`` = T + V, sampled every ``Ts``.
     """
     x0 = initial_state(model, v, lean, lean_rate, steer_rate, p)
     pv = model.param_vector({**(p or {}), "v": v})
-    K = int(round(duration / period))
-    step = _step(model, period / substeps, substeps)
+    K = int(round(duration / Ts))
+    step = _step(model, Ts / substeps, substeps)
     X, M = step.mapaccum(K)(x0, ca.DM.zeros(step.size1_in(1), K), ca.repmat(ca.DM(pv), 1, K))
     X = np.hstack([x0[:, None], np.asarray(X)]).T
     M = np.hstack([np.asarray(_monitor0(model, x0, pv))[:, None], np.asarray(M)]).T
     n = len(x0) // 2
     coords = model.manifest["coordinates"]
-    return {"t": period * np.arange(K + 1), "q": X[:, :n], "qd": X[:, n:], "phi": X[:, coords.index("phi")],
+    return {"t": Ts * np.arange(K + 1), "q": X[:, :n], "qd": X[:, n:], "phi": X[:, coords.index("phi")],
             "delta": X[:, coords.index("delta")], "holonomic": M[:, 0], "nonholonomic": M[:, 1],
             "energy": M[:, 2]}
 
