@@ -285,6 +285,8 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())
                    if meth == "lagrange"},
         "constraints": [c.name for c in md.constraints] + [h.name for h in md.holonomic_constraints],
+        **({"partition": {"q1": [str(c.func) for c in md.partition.q1], "q2": [str(c.func) for c in md.partition.q2]}}
+           if md.partition is not None else {}),
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
            if md.holonomic_constraints else {}),
         "parameters": [{"name": p.name, "default": p.default, "unit": p.unit, "doc": p.doc} for p in md.parameters],

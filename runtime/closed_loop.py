@@ -6,9 +6,9 @@ evaluation, so the constraints hold by construction along any integration (``|A(
 still measured and reported). One controller period is one CasADi SX function:
 
 1. the true tracking errors at ``t_k`` are recorded (running maxima kept in the loop state);
-2. the external measurement ``[q1, nu]`` (tracked coordinates and their rates) gets additive
+2. the external measurement ``[q1, q1d]`` (tracked coordinates and their rates) gets additive
    Gaussian noise and enters a delay line together with the reference of that instant and the
-   onboard readings (dependent coordinates and their rates, i.e. the encoders);
+   onboard readings (the other coordinates ``q2`` and their rates, e.g. the encoders);
 3. the computed-torque law of the generated model (``pid_control`` or ``pd_control``) runs on
    the controller's parameters (which may differ from the plant's) with the measurement
    ``latency_steps`` periods old;
@@ -34,8 +34,10 @@ A run is *diverged* when a true tracking-error group leaves the workspace bound 
 turns non-finite) or when the limiter acts for ``saturation_time`` seconds in a row.
 
 Generic: the model needs ``forward_dynamics``, ``constraint_matrix`` (when it has constraints),
-the partition law with the tracked coordinates first and independent speeds equal to their
-rates, and optionally ``limit_forces`` and ``motor_voltage`` (affine in the input).
+the partition law with the tracked coordinates ``q1`` first in ``q``, and optionally
+``limit_forces`` and ``motor_voltage`` (affine in the input). ``q2`` may hold dependent
+coordinates (whose rates follow from the constraints, as a wheeled base's casters) and free
+ones (an unactuated link of a chain).
 :meth:`ClosedLoop.simulate_python` is the same loop step by step in Python (the benchmark's
 comparison and the tests' oracle for the assembly).
 
@@ -55,6 +57,7 @@ import casadi as ca
 import numpy as np
 
 from runtime.casadi_tools import compile_c, mapaccum_nested
+from runtime.control_laws import computed_torque
 from runtime.model import GeneratedModel, ParamsLike
 from runtime.plant import ConstrainedPlant
 from runtime.validation import as_gain, as_samples, as_vector, period as check_period, positive
@@ -245,10 +248,11 @@ class ClosedLoop:
             raise ValueError(f"{model.name}: the closed loop needs the generated functions {missing} "
                              f"(a model with a partition)")
         self.k = model.reduced_mass.out_shapes[0][0]
-        if self.plant.independent != list(range(self.k)):
-            raise ValueError(f"{model.name}: the closed loop needs the tracked coordinates first and the "
-                             f"independent speeds equal to their rates (got independent indices "
-                             f"{self.plant.independent}, {self.k} tracked)")
+        coords = list(model.manifest["coordinates"])
+        q1 = model.manifest.get("partition", {}).get("q1", coords[:self.k])
+        if list(q1) != coords[:self.k]:
+            raise ValueError(f"{model.name}: the closed loop needs the tracked coordinates first in q; the "
+                             f"partition tracks {list(q1)} of {coords}: reorder the model's coordinates")
         self.groups = self._groups(error_groups)
         self._law = model.function(need[0]).sx
         has = set(model.functions)
@@ -321,7 +325,7 @@ class ClosedLoop:
         q, nu = z[:pl.n_q], z[pl.n_q:]
         qd = pl.speeds(q, nu, pp)
         onboard = ca.vertcat(q[k:], qd[k:])  # encoders: dependent coordinates and rates, current
-        meas = ca.vertcat(q[:k] + C["sigma"][:k] * w[:k], nu + C["sigma"][k:] * w[k:])
+        meas = ca.vertcat(q[:k] + C["sigma"][:k] * w[:k], qd[:k] + C["sigma"][k:] * w[k:])
         sample = ca.vertcat(meas, ref[:2 * k], onboard)
         late, buf_next = self._delay(X["buf"], sample, C["latency"])
         cur = C["current_ref"][0]
@@ -339,9 +343,9 @@ class ClosedLoop:
         u_act, sat = self._drive(q, qd, qc, qdc, u, pp, pc, C["drive"][0])
         h = C["Ts"][0] / self.substeps
         z_next = pl.rk4(z, u_act, pp, h, self.substeps)
-        stats = self._statistics(X, q[:k] - ref[:k], nu - ref[k:2 * k], pl.residual(z, pp), sat,
+        stats = self._statistics(X, q[:k] - ref[:k], qd[:k] - ref[k:2 * k], pl.residual(z, pp), sat,
                                  C["workspace"][0])
-        y = ca.vertcat(q[:k] - ref[:k], nu - ref[k:2 * k], u_act, sat, pl.residual(z, pp), q)
+        y = ca.vertcat(q[:k] - ref[:k], qd[:k] - ref[k:2 * k], u_act, sat, pl.residual(z, pp), q)
         return ca.Function("closed_loop_step", [x, ref, w, cfg], [ca.vertcat(z_next, ei, buf_next, stats), y],
                            ["x", "ref", "noise", "cfg"], ["x_next", "y"])
 
@@ -440,7 +444,7 @@ class ClosedLoop:
         qd0 = np.asarray(pl.speeds_function()(q0, nu0, self.model.param_vector(p))).ravel()
         taps = []
         for j in range(self.max_latency, 0, -1):  # oldest first
-            taps.append(np.r_[q0[:k], nu0, r0[:k] - j * Ts * r0[k:2 * k], r0[k:2 * k], q0[k:], qd0[k:]])
+            taps.append(np.r_[q0[:k], qd0[:k], r0[:k] - j * Ts * r0[k:2 * k], r0[k:2 * k], q0[k:], qd0[k:]])
         L = self._layout()
         stats = [np.zeros(L[n]) for n in ("err", "rate", "res", "streak", "streak_max", "sat", "bad")]
         return np.concatenate([q0, nu0, np.zeros(k), *taps, *stats])
@@ -572,7 +576,8 @@ class ClosedLoop:
         Every period calls the generated functions one at a time through
         :class:`runtime.model.GeneratedFunction` (buffers, numpy arrays): the comparison for
         the compiled loop's speed, and an oracle for its assembly (delay line, drives, law).
-        The noise is drawn as in :meth:`simulate`.
+        The noise is drawn as in :meth:`simulate`. The PD law goes through
+        :func:`runtime.control_laws.computed_torque`, which refuses a singular configuration.
 
         Returns
         -------
@@ -580,6 +585,11 @@ class ClosedLoop:
             ``t`` (K + 1,), ``x`` the plant state ``[q; nu]`` (K + 1, n_z), ``u`` the input that
             acted (K, n_u); ``extra``: ``e``, ``ed`` (K, k) true errors, ``saturated`` (K,),
             ``q``, ``qd`` (K, n_q) at the instants ``t_k``, ``k < K``.
+
+        Raises
+        ------
+        runtime.control_laws.SingularConfigurationError
+            With ``law='pd'``, where the inputs cannot produce every ``q1`` acceleration.
         """
         m, pl, k = self.model, self.plant, self.k
         R = as_samples("simulate_python: reference", reference, 3 * k)
@@ -597,7 +607,8 @@ class ClosedLoop:
             q, nu = z[:pl.n_q], z[pl.n_q:]
             qd = pl.speeds_numeric(q, nu, pp)
             onboard = np.r_[q[k:], qd[k:]]
-            sample = np.r_[q[:k] + cfg["sigma"][:k] * W[j, :k], nu + cfg["sigma"][k:] * W[j, k:], r[:2 * k], onboard]
+            sample = np.r_[q[:k] + cfg["sigma"][:k] * W[j, :k], qd[:k] + cfg["sigma"][k:] * W[j, k:], r[:2 * k],
+                           onboard]
             late = sample if L == 0 else line[self.max_latency - L]
             if self.max_latency:
                 line = line[1:] + [sample]
@@ -608,10 +619,10 @@ class ClosedLoop:
             if self.law == "pid":
                 ei = ei + e
                 u = m.pid_control(qc, qdc, r[2 * k:], e, ei, ed, cfg["Kp"], cfg["Ki"], cfg["Kd"], pc)
-            else:
-                u = m.pd_control(qc, qdc, r[2 * k:], e, ed, cfg["Kp"], cfg["Kd"], pc)
+            else:  # the guarded law: a singular configuration is an error naming q, not a huge input
+                u = computed_torque(m, qc, qdc, r[2 * k:], e, ed, cfg["Kp"], cfg["Kd"], pc)
             u_act, sat = self._drive_np(run.drive, q, qd, qc, qdc, u, pp, pc)
-            for name, v in (("e", q[:k] - r[:k]), ("ed", nu - r[k:2 * k]), ("u", u_act), ("saturated", sat),
+            for name, v in (("e", q[:k] - r[:k]), ("ed", qd[:k] - r[k:2 * k]), ("u", u_act), ("saturated", sat),
                             ("q", q), ("qd", qd)):
                 log[name].append(v)
             z = pl.rk4(z, u_act, pp, h, self.substeps)
