@@ -20,7 +20,7 @@ from .equations import Equations, Symbols, sample_states, solve_numeric, system_
 from .model import Model, ModelError
 
 DEFAULT_TOL = 1e-10
-SYMBOLIC_MAX_COORDINATES = 4  # symbolic proofs are cheap up to here (Leonard: 0.1 s)
+SYMBOLIC_MAX_COORDINATES = 4  # symbolic proofs of the reduced equations stay cheap up to here
 
 
 class CrossCheckError(ModelError):

@@ -303,7 +303,7 @@ class Report:
     Parameters
     ----------
     model : str
-        Model name (``leonard``).
+        Model (study) name.
     title : str
         Heading of ``report.md``.
     """

@@ -256,10 +256,15 @@ class _CasadiQP:
 def run_casadi_osqp(prob: BenchProblem, N: int, n_steps: int = 200,
                     repeats: int = 3) -> RouteResult:
     """Closed loop with the same QP through ``casadi.qpsol`` and its osqp plugin."""
-    ctrls: list[_CasadiQP] = []
+    return _route(prob, n_steps, repeats, lambda: _CasadiQP(prob, int(N)))
+
+
+def _route(prob: BenchProblem, n_steps: int, repeats: int, factory: Callable) -> RouteResult:
+    """:func:`_closed_loop` over fresh controllers from ``factory``; failures of the last one."""
+    ctrls: list = []
 
     def make():
-        ctrls.append(_CasadiQP(prob, int(N)))
+        ctrls.append(factory())
         return ctrls[-1]
 
     res = _closed_loop(prob, n_steps, repeats, make)
@@ -322,15 +327,7 @@ def run_do_mpc(prob: BenchProblem, N: int, n_steps: int = 200,
     """Closed loop with do-mpc (IPOPT); None when do-mpc is not installed."""
     if not do_mpc_available():
         return None
-    ctrls: list = []
-
-    def make():
-        ctrls.append(_do_mpc_controller(prob, int(N)))
-        return ctrls[-1]
-
-    res = _closed_loop(prob, n_steps, repeats, make)
-    res.failures = ctrls[-1].failures
-    return res
+    return _route(prob, n_steps, repeats, lambda: _do_mpc_controller(prob, int(N)))
 
 
 # --------------------------------------------------------------------------- comparison
