@@ -182,10 +182,7 @@ def obsv(A: np.ndarray, C: np.ndarray) -> np.ndarray:
     """
     A = as_matrix("A", A, square=True)
     C = as_matrix("C", C, cols=A.shape[0])
-    blocks = [C]
-    for _ in range(A.shape[0] - 1):
-        blocks.append(blocks[-1] @ A)
-    return np.vstack(blocks)
+    return ctrb(A.T, C.T).T  # duality: (A, C) observable iff (A^T, C^T) controllable
 
 
 @dataclass(frozen=True)
