@@ -1,23 +1,31 @@
 # eomc: `make demo` and `make test` work on a fresh clone (they create .venv when it is missing).
+# They install the tested dependency set pinned in constraints.txt (`make lock` refreshes it);
+# `make test-latest` runs the suite against freshly resolved versions in .venv-latest.
 PYTHON ?= python3
 # small matrices: one BLAS thread is much faster than two contending ones on this 2-core box
 export OPENBLAS_NUM_THREADS ?= 1
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.eomc-installed
+LOCK   := constraints.txt
+EXTRAS := derive,test,docs,lint
+comma  := ,
+LATEST := .venv-latest
 MODELS := $(notdir $(patsubst %/manifest.json,%,$(wildcard generated/*/manifest.json)))
 SOURCES := $(filter-out __init__,$(basename $(notdir $(wildcard derive/models/*.py))))
 TMPGEN := $(shell mktemp -u /tmp/eomc-check-XXXXXX)
 
-.PHONY: demo test test-all models check-generated lib bench reports clean-lib help
+.PHONY: demo test test-all test-latest lock docs models check-generated lib bench reports clean-lib help
 
 help:
-	@echo "make demo | test | test-all | models | check-generated | lib | bench | reports"
+	@echo "make demo | test | test-all | test-latest | lock | docs | models | check-generated | lib | bench | reports"
 
-$(STAMP): pyproject.toml
+# The lock is a constraints file: pip installs the project with its extras and takes every
+# version from the lock (a package not listed there, e.g. on another Python, resolves freely).
+$(STAMP): pyproject.toml $(LOCK)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[derive,test]"
+	$(PY) -m pip install -q -c $(LOCK) pip
+	$(PY) -m pip install -q -c $(LOCK) -e ".[$(EXTRAS)]"
 	@touch $(STAMP)
 
 demo: $(STAMP)   ## the main job on the committed generated models
@@ -28,6 +36,23 @@ test: $(STAMP)   ## the whole suite except @pytest.mark.slow
 
 test-all: $(STAMP)   ## everything, including the slow exhaustive checks
 	$(PY) -m pytest -q -m "slow or not slow"
+
+test-latest:   ## the suite against the newest releases the pyproject ranges allow (drift seen early)
+	@test -x $(LATEST)/bin/python || $(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q --upgrade pip
+	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
+	@grep -E '^[A-Za-z0-9]' $(LOCK) | sort -f > $(LATEST)/lock.txt
+	@$(LATEST)/bin/python -m pip freeze --exclude-editable | sort -f > $(LATEST)/now.txt
+	@echo "newer than the lock (< lock, > now):"; diff $(LATEST)/lock.txt $(LATEST)/now.txt | grep '^[<>]' || true
+	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
+
+lock: $(STAMP)   ## re-resolve the newest versions the pyproject ranges allow into constraints.txt
+	$(PY) -m piptools compile --quiet --upgrade --strip-extras --no-emit-index-url --no-emit-find-links \
+	  --pip-args "--isolated" $(foreach e,$(subst $(comma), ,$(EXTRAS)),--extra $(e)) --output-file $(LOCK) pyproject.toml
+	$(MAKE) $(STAMP)
+
+docs: $(STAMP)   ## the documentation site into docs/_build/html (warnings are errors)
+	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html
 
 models: $(STAMP)   ## regenerate generated/ (skips models whose derive/ sources are unchanged)
 	$(PY) -m derive
