@@ -253,6 +253,17 @@ def source_hashes(model_name: str) -> dict:
     return {"model_sha256": hashlib.sha256(model_src).hexdigest(), "derive_sha256": h.hexdigest()}
 
 
+def _linearization_entry(md, mode: str, lin) -> dict:
+    """Manifest entry of one linearization: states, its functions and the output groups."""
+    suffix = "" if mode == "torque" else f"_{mode}"
+    entry = {"states": [str(s) for s in lin.states],
+             "function": f"linear_model{suffix}",
+             "nominal_input": f"nominal_input{suffix}"}
+    if lin.outputs:  # output_matrix holds one H per group (same for every mode), rows as listed
+        entry["outputs"] = {name: list(md.linearization.outputs[name]) for name in lin.outputs}
+    return entry
+
+
 def _residual_bound(r: float) -> str:
     """Residuals as a power-of-ten bound, floored at 1e-12.
 
@@ -294,10 +305,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],
                        "file": f"{e.function.name()}.casadi"} for e in funcs],
-        "linearization": {mode: {"states": [str(s) for s in lin.states],
-                                 "function": "linear_model" + ("" if mode == "torque" else "_motor"),
-                                 "nominal_input": "nominal_input" + ("" if mode == "torque" else "_motor")}
-                          for mode, lin in sorted(d.linear.items())},
+        "linearization": {mode: _linearization_entry(md, mode, lin) for mode, lin in sorted(d.linear.items())},
         "methods": sorted({meth for meth, _ in d.equations}),
         "methods_skipped": d.skipped,
         "crosscheck": [{"mode": r.mode, "pair": r.pair, "quantity": r.quantity, "residual_below": _residual_bound(r.residual)}
