@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import keyword
+import os
+import re
+import string
+import subprocess
+import sys
+from importlib import resources
 from pathlib import Path
 
 from .studies import available
@@ -40,6 +47,57 @@ def _bench(args: argparse.Namespace) -> int:
     return 2
 
 
+REPO = Path(__file__).resolve().parent.parent
+MODEL_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+def _derive(args: argparse.Namespace) -> int:
+    # a subprocess keeps SymPy and derive/ out of the runtime's interpreter
+    cmd = [sys.executable, "-m", "derive", *args.models, *(["--force"] if args.force else []),
+           *(["--out", str(args.out)] if args.out else [])]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    return subprocess.call(cmd, cwd=REPO, env=env)
+
+
+def model_skeleton(name: str) -> str:
+    """Source of a commented model skeleton named ``name`` (the tutorial's template).
+
+    Parameters
+    ----------
+    name : str
+        Model name: lower case letters, digits and underscores, starting with a letter.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not a valid model (and Python module) name.
+    """
+    if not MODEL_NAME.match(name) or keyword.iskeyword(name):
+        raise ValueError(f"model name {name!r} must be lower case letters, digits and underscores, starting "
+                         "with a letter (it names derive/models/<name>.py and generated/<name>/)")
+    template = resources.files("runtime").joinpath("templates/model.py.tmpl").read_text(encoding="utf-8")
+    return string.Template(template).substitute(name=name)
+
+
+def _new(args: argparse.Namespace) -> int:
+    try:
+        text = model_skeleton(args.name)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    folder = args.dir or REPO / "derive" / "models"
+    target = Path(folder) / f"{args.name}.py"
+    if not Path(folder).is_dir():
+        print(f"error: {folder} is not a folder (give --dir, or run from a source checkout)", file=sys.stderr)
+        return 2
+    if target.exists() and not args.force:
+        print(f"error: {target} exists; nothing written (--force overwrites)", file=sys.stderr)
+        return 1
+    target.write_text(text, encoding="utf-8")
+    print(f"wrote {target}: edit it, then `eomc derive {args.name}` writes generated/{args.name}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="eomc", description="eomc runtime: generated models, studies and benchmarks.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -61,6 +119,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["mpc"])
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of that benchmark (e.g. --json FILE)")
     p.set_defaults(func=_bench)
+    p = sub.add_parser("derive", help="derive, cross-check and emit models into generated/ (python -m derive)")
+    p.add_argument("models", nargs="*", metavar="MODEL", help="models of derive/models/ (default: all)")
+    p.add_argument("--force", action="store_true", help="regenerate even when generated/<model> is current")
+    p.add_argument("--out", type=Path, default=None, help="output root (default: generated/)")
+    p.set_defaults(func=_derive)
+    p = sub.add_parser("new", help="write a commented model skeleton into derive/models/NAME.py")
+    p.add_argument("name", metavar="NAME", help="model name (lower case, digits, underscores)")
+    p.add_argument("--dir", type=Path, default=None, help="folder to write into (default: derive/models/)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.set_defaults(func=_new)
     return ap
 
 

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+import runtime
+from runtime import interop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,3 +41,43 @@ def test_bad_arguments():
     assert run("-m", "runtime", "report", "nothing").returncode == 2
     res = run("-m", "derive", "nothing", "--out", "/tmp/eomc-nothing")
     assert res.returncode == 1 and "no model 'nothing'" in res.stderr
+
+
+# --------------------------------------------------------------------------- derive / new
+@pytest.mark.parametrize("cmd", ["derive", "new"])
+def test_derive_and_new_have_help(cmd):
+    res = run("-m", "runtime", cmd, "--help")
+    assert res.returncode == 0 and "usage" in res.stdout.lower(), res.stderr
+
+
+def test_derive_is_python_m_derive():
+    res = run("-m", "runtime", "derive", "leonard")
+    assert res.returncode == 0, res.stderr
+    assert "leonard: up to date with derive/" in res.stdout
+    res = run("-m", "runtime", "derive", "nothing", "--out", "/tmp/eomc-nothing")
+    assert res.returncode == 1 and "no model 'nothing'" in res.stderr
+
+
+def test_new_writes_a_skeleton_that_derives(tmp_path):
+    """The skeleton goes into a copy of derive/ (the repository's derive/models stays as it is)."""
+    shutil.copytree(REPO / "derive", tmp_path / "derive", ignore=shutil.ignore_patterns("__pycache__"))
+    models = tmp_path / "derive" / "models"
+    res = run("-m", "runtime", "new", "hover", "--dir", str(models))
+    assert res.returncode == 0, res.stderr
+    text = (models / "hover.py").read_text()
+    assert 'Model("hover"' in text and "$" not in text
+    again = run("-m", "runtime", "new", "hover", "--dir", str(models))
+    assert again.returncode == 1 and "exists" in again.stderr and (models / "hover.py").read_text() == text
+    assert run("-m", "runtime", "new", "Hover-1", "--dir", str(models)).returncode == 2
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    res = subprocess.run([sys.executable, "-m", "derive", "hover", "--out", str(tmp_path / "gen")],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    hover = runtime.load("hover", root=tmp_path / "gen", check_stale=False)
+    m, c, V = (hover.param(k) for k in ("m", "c", "V"))
+    # steady motion along n1: thrust c V balances the drag, nothing accelerates
+    np.testing.assert_allclose(hover.forward_dynamics([0.3, 0, 0], [V, 0, 0], [c * V, 0]), 0, atol=1e-14)
+    F, G = hover.linear_model()
+    assert F[0, 0] == pytest.approx(-c / m) and G[0, 0] == pytest.approx(1 / m)
+    ss = interop.to_statespace(hover, outputs="H_S")
+    assert ss.state_labels == ["x_d", "y_d", "theta_d", "x", "y", "theta"] and ss.input_labels == ["F", "tau"]
