@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -17,7 +18,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDIES = ROOT / "runtime" / "studies"
-SEEDS = Path("/work/shared/seeds")
+# Where the plain-text theses may be (docs/theses.md): $EOMC_THESES, docs/theses/, ../shared/seeds/.
+THESIS_DIRS = [Path(d) for d in [os.environ.get("EOMC_THESES")] if d] + [ROOT / "docs" / "theses",
+                                                                         ROOT.parent / "shared" / "seeds"]
 FILES = {"leonard": "leonard/thesis.json", "homer": "homer/thesis.json"}
 KINDS = {"table", "text", "figure", "parameter", "datasheet"}
 RELATIONS = {"=", "~", "<", "<=", ">", ">="}
@@ -65,10 +68,17 @@ def test_structure(doc: dict) -> None:
         assert e["kind"] in KINDS and e["relation"] in RELATIONS, e["id"]
 
 
+def thesis_text(name: str) -> Path | None:
+    """The plain-text thesis ``name`` from the first folder of THESIS_DIRS that has it."""
+    return next((d / name for d in THESIS_DIRS if (d / name).is_file()), None)
+
+
 def test_text_is_raw_ocr_at_cited_line(doc: dict) -> None:
-    seed = SEEDS / Path(doc["source"].split(":")[0]).name
-    if not seed.exists():
-        pytest.skip(f"seed {seed} not available")
+    name = Path(doc["source"].split(":")[0]).name
+    seed = thesis_text(name)
+    if seed is None:
+        pytest.skip(f"thesis text {name} not found: put it in docs/theses/ or set EOMC_THESES to the "
+                    f"folder holding it (docs/theses.md)")
     lines = seed.read_text(encoding="utf-8").split("\n")
     for e in doc["entries"]:
         m = LINE_RE.search(e["where"])
