@@ -57,9 +57,10 @@ def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
 
 def sympy_route(model_name: str, fname: str):
     """A callable evaluating the same quantity from the SymPy derivation (None if not covered)."""
+    import sympy as sp
+
     from derive.equations import Symbols
     from derive.pipeline import derive, load_model
-    import sympy as sp
 
     if fname != "forward_dynamics":
         return None

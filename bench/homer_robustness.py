@@ -30,8 +30,7 @@ from pathlib import Path  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from runtime.studies.homer import (HomerStudy, robustness_grid, robustness_rows,  # noqa: E402
-                                   robustness_runs)
+from runtime.studies.homer import HomerStudy, robustness_grid, robustness_rows, robustness_runs  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

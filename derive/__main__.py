@@ -71,7 +71,8 @@ def _current(folder: Path, name: str) -> bool:
     except (OSError, ValueError):
         return False
     return (man.get("sources") == source_hashes(name)
-            and man.get("versions") == {"casadi": casadi.__version__, "sympy": sympy.__version__})
+            and man.get("versions") == {"casadi": casadi.__version__,  # type: ignore[attr-defined]
+                                        "sympy": sympy.__version__})
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ class PairResult:
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
-    scale = max(np.linalg.norm(a), np.linalg.norm(b), 1.0)
+    scale = max(float(np.linalg.norm(a)), float(np.linalg.norm(b)), 1.0)
     return float(np.linalg.norm(a - b) / scale)
 
 

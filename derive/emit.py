@@ -142,8 +142,8 @@ def build_functions(d: Derivation) -> list[Emitted]:
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]
         res = f(*[v for _, v in ins])
-        res = res if isinstance(res, (list, tuple)) else [res]
-        add(alias, ins, list(zip([f.name_out(i) for i in range(f.n_out())], res)), f"Alias of {target}.")
+        outs = list(res) if isinstance(res, (list, tuple)) else [res]
+        add(alias, ins, list(zip([f.name_out(i) for i in range(f.n_out())], outs)), f"Alias of {target}.")
     return out
 
 
@@ -256,9 +256,9 @@ def source_hashes(model_name: str) -> dict:
 def _linearization_entry(md, mode: str, lin) -> dict:
     """Manifest entry of one linearization: states, its functions and the output groups."""
     suffix = "" if mode == "torque" else f"_{mode}"
-    entry = {"states": [str(s) for s in lin.states],
-             "function": f"linear_model{suffix}",
-             "nominal_input": f"nominal_input{suffix}"}
+    entry: dict[str, object] = {"states": [str(s) for s in lin.states],
+                                "function": f"linear_model{suffix}",
+                                "nominal_input": f"nominal_input{suffix}"}
     if lin.outputs:  # output_matrix holds one H per group (same for every mode), rows as listed
         entry["outputs"] = {name: list(md.linearization.outputs[name]) for name in lin.outputs}
     return entry
@@ -308,12 +308,13 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
         "linearization": {mode: _linearization_entry(md, mode, lin) for mode, lin in sorted(d.linear.items())},
         "methods": sorted({meth for meth, _ in d.equations}),
         "methods_skipped": d.skipped,
-        "crosscheck": [{"mode": r.mode, "pair": r.pair, "quantity": r.quantity, "residual_below": _residual_bound(r.residual)}
+        "crosscheck": [{"mode": r.mode, "pair": r.pair, "quantity": r.quantity,
+                        "residual_below": _residual_bound(r.residual)}
                        for r in d.residuals],
         "c_source": f"{md.name}.c",
         "c_sha256": c_sha,
         "sources": source_hashes(md.name),
-        "versions": {"casadi": ca.__version__, "sympy": sp.__version__},
+        "versions": {"casadi": ca.__version__, "sympy": sp.__version__},  # type: ignore[attr-defined]
     }
 
 
@@ -349,7 +350,8 @@ def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
         t0 = time.perf_counter()
         for e in funcs:
             e.function.save(str(stage / f"{e.function.name()}.casadi"))
-        cg = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double",
+                                            "casadi_int": "long long int"})
         for e in funcs:
             cg.add(e.function)
         cg.generate(str(stage) + os.sep)

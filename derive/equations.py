@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 import sympy as sp
 
-from .model import T, Force, Model, ModelError, Torque
+from .model import Force, Model, ModelError, T, Torque
 
 MODES = ("torque", "motor")
 
@@ -50,14 +50,14 @@ class Symbols:
     qdd: list
 
     @classmethod
-    def of(cls, model: Model) -> "Symbols":
+    def of(cls, model: Model) -> Symbols:
         n = len(model.q)
         names = [str(qi.func) for qi in model.q]
         return cls([sp.Symbol(f"{nm}", real=True) for nm in names],
                    [sp.Symbol(f"{nm}_d", real=True) for nm in names],
                    [sp.Symbol(f"{nm}_dd", real=True) for nm in names][:n])
 
-    def plain(self, model: Model, expr):
+    def plain(self, model: Model, expr: sp.Basic | sp.MatrixBase | float) -> sp.Basic | sp.MatrixBase:
         """Replace q'', q', q (in that order) by plain symbols."""
         subs = {model.q[i].diff(T, 2): self.qdd[i] for i in range(len(model.q))}
         expr = sp.sympify(expr).subs(subs)

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import sympy as sp
-from sympy.physics.mechanics import Point, ReferenceFrame, RigidBody, dynamicsymbols, inertia
 from sympy.core.function import AppliedUndef
-from sympy.physics.vector import Vector
+from sympy.physics.mechanics import Point, ReferenceFrame, RigidBody, dynamicsymbols, inertia
+from sympy.physics.vector import Dyadic, Vector
 
 T = dynamicsymbols._t
 
@@ -57,7 +58,7 @@ class Body:
     masscenter: Point
     frame: ReferenceFrame
     mass: sp.Expr
-    inertia: object  # sympy Dyadic about the mass centre
+    inertia: Dyadic  # about the mass centre
 
     def rigid_body(self) -> RigidBody:
         return RigidBody(self.name, self.masscenter, self.frame, self.mass, (self.inertia, self.masscenter))
@@ -185,7 +186,7 @@ class DCMotor:
         return (self.N * self.k_T * (voltage - self.k_E * self.N * rate) / self.R_a
                 - self.N**2 * self.f_V * rate - self.N**2 * self.J * rate_dot)
 
-    def voltage_for(self, wheel_torque: sp.Expr, rate: sp.Expr, rate_dot: sp.Expr = sp.Integer(0)) -> sp.Expr:
+    def voltage_for(self, wheel_torque: sp.Expr, rate: sp.Expr, rate_dot: sp.Expr = sp.S.Zero) -> sp.Expr:
         """Inverse model: the voltage that produces ``wheel_torque`` at wheel rate ``rate``."""
         motor_torque = (wheel_torque + self.N**2 * self.f_V * rate + self.N**2 * self.J * rate_dot) / self.N
         return self.R_a * motor_torque / self.k_T + self.k_E * self.N * rate
@@ -369,7 +370,8 @@ class Model:
     def torque(self, vector: Vector, body: str) -> None:
         self.loads.append(Torque(vector, body))
 
-    def dc_motor(self, **kw) -> DCMotor:
+    def dc_motor(self, **kw: Any) -> DCMotor:
+        """Declare a DC motor (the fields of :class:`DCMotor`)."""
         m = DCMotor(**kw)
         self.motors.append(m)
         return m
@@ -438,6 +440,13 @@ class Model:
     @property
     def defaults(self) -> dict:
         return {p.symbol: p.default for p in self.parameters}
+
+    @property
+    def inertial(self) -> ReferenceFrame:
+        """The inertial frame (a clear error when :meth:`inertial_frame` was not called)."""
+        if self.frame is None:
+            raise ModelError(f"model {self.name!r}: no inertial frame; call md.inertial_frame() first")
+        return self.frame
 
     def body_named(self, name: str) -> Body:
         for b in self.bodies:

@@ -62,7 +62,7 @@ def write_api_pages() -> None:
         old.unlink()
     lines = []
     for package in PACKAGES:
-        lines += [f".. toctree::", f"   :caption: {package}", "   :maxdepth: 1", ""]
+        lines += [".. toctree::", f"   :caption: {package}", "   :maxdepth: 1", ""]
         for name in modules(package):
             (out / f"{name}.rst").write_text(f"{name}\n{'=' * len(name)}\n\n.. automodule:: {name}\n")
             lines.append(f"   generated/{name}")

@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import importlib
 import warnings
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
@@ -124,8 +125,8 @@ def to_statespace(model: GeneratedModel | str, function: str = "linear_model", p
     Returns
     -------
     control.StateSpace
-        Named ``'<model>_<function>'`` (python-control forbids dots); states, inputs and outputs named as in the manifest
-        (``D = 0``).
+        Named ``'<model>_<function>'`` (python-control forbids dots); states, inputs and
+        outputs named as in the manifest (``D = 0``).
 
     Raises
     ------
@@ -246,5 +247,6 @@ def _rhs(md: GeneratedModel, function: str, nonlinear: bool, x: ca.SX, u: ca.SX,
     if Ts is None:
         F, G = f(pv)
         return ca.mtimes(F, x) + ca.mtimes(G, u)
-    Phi, Gamma = lti.c2d(*md.function(function)(p=p), Ts)
+    F, G = md.function(function)(p=p)
+    Phi, Gamma = lti.c2d(F, G, Ts)
     return ca.mtimes(ca.DM(Phi), x) + ca.mtimes(ca.DM(Gamma), u)

@@ -219,7 +219,8 @@ class Entry:
         finite = {k: v for k, v in self.values.items() if v is not None}
         if not finite or self.thesis is None or self.relation not in ("=", "~"):
             return "no variant reproduces it"
-        k = min(finite, key=lambda k: abs(finite[k] - self.thesis))
+        thesis = self.thesis
+        k = min(finite, key=lambda k: abs(finite[k] - thesis))
         return f"no variant reproduces it (closest {_fmt(finite[k])}: `{k}`)"
 
     def to_json(self) -> dict[str, Any]:
@@ -265,7 +266,7 @@ def _fit(entries: list[Entry], var: str) -> tuple[int, float]:
     for e in entries:
         v = e.values.get(var)
         hits += judge(e.thesis, v, e.relation, e.rtol, e.atol)[0] == REPRODUCED
-        if e.relation in ("=", "~") and e.thesis != 0:
+        if e.relation in ("=", "~") and e.thesis is not None and e.thesis != 0:
             r = v / e.thesis if v is not None else -1.0
             logs.append(math.log(r) if r > 0 else math.inf)
     rms = math.sqrt(sum(x * x for x in logs) / len(logs)) if logs else 0.0

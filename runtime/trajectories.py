@@ -65,7 +65,7 @@ def _time_grid(duration: float, Ts: float | None, t: ArrayLike | None) -> FloatA
         return tt
     step = positive("Ts", 0.01 if Ts is None else Ts)
     n = int(np.ceil(duration / step - 1e-9))
-    return np.arange(n + 1) * step
+    return np.arange(n + 1, dtype=np.float64) * np.float64(step)
 
 
 # --------------------------------------------------------------------------- limits

@@ -12,7 +12,7 @@ import sympy as sp
 from sympy.physics.mechanics import KanesMethod, dynamicsymbols
 
 from ..equations import Equations, Symbols, linear_split, mode_inputs, mode_loads, set_velocities
-from ..model import T, Model
+from ..model import Model, T
 
 
 def derive(model: Model, mode: str) -> Equations:

@@ -11,7 +11,7 @@ import sympy as sp
 from sympy.physics.mechanics import LagrangesMethod
 
 from ..equations import Equations, Symbols, linear_split, mode_inputs, mode_loads, set_velocities
-from ..model import T, Model, ModelError
+from ..model import Model, ModelError, T
 
 
 def kinetic_energy(model: Model) -> sp.Expr:

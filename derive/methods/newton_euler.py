@@ -13,7 +13,7 @@ import sympy as sp
 from sympy.physics.vector import Vector
 
 from ..equations import Equations, Symbols, linear_split, mode_inputs, mode_loads, set_velocities
-from ..model import T, Model, ModelError
+from ..model import Model, ModelError, T
 
 
 class NotApplicable(ModelError):
@@ -22,7 +22,7 @@ class NotApplicable(ModelError):
 
 def _require_planar(model: Model) -> None:
     """Every body must turn about z only and move in the xy plane, or these equations are incomplete."""
-    N = model.frame
+    N = model.inertial
     for b in model.bodies:
         w = b.frame.ang_vel_in(N)
         v = model.velocity(b.masscenter)
@@ -34,7 +34,7 @@ def _require_planar(model: Model) -> None:
 def derive(model: Model, mode: str) -> Equations:
     """Newton-Euler equations of a planar ``model`` in input ``mode``."""
     set_velocities(model)
-    N = model.frame
+    N = model.inertial
     _require_planar(model)
     lam = [sp.Symbol(f"lam{i + 1}", real=True) for i in range(len(model.constraints))]
     joint_r = [(sp.Symbol(f"{j.name}_Rx", real=True), sp.Symbol(f"{j.name}_Ry", real=True)) for j in model.joints]

@@ -18,7 +18,7 @@ import math
 
 import sympy as sp
 
-from derive.model import T, Model, Partition
+from derive.model import Model, Partition, T
 
 
 def build() -> Model:

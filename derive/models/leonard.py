@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sympy as sp
 
-from derive.model import T, Linearization, Model
+from derive.model import Linearization, Model, T
 
 
 def build() -> Model:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import sympy as sp
 
-from derive.model import T, Model, ModelError
+from derive.model import Model, ModelError, T
 from derive.pipeline import derive
 
 REPO = Path(__file__).resolve().parents[2]

@@ -8,7 +8,7 @@ import sympy as sp
 
 import runtime
 from derive.emit import write
-from derive.model import T, Linearization, Model, ModelError, Partition
+from derive.model import Linearization, Model, ModelError, Partition, T
 from derive.pipeline import derive
 
 

@@ -248,7 +248,7 @@ def test_power_balance_on_manifold(model, layout):
         power = (D @ u) @ qd
         assert G @ qd + qd @ M @ qdd == pytest.approx(power, rel=1e-9, abs=1e-9)
 
-        def rhs(_t, s):
+        def rhs(_t, s, u=u, p=p):
             return np.r_[s[6:], model.forward_dynamics(s[:6], s[6:], u, p)]
 
         h = 1e-3
