@@ -24,7 +24,7 @@ help:
 # version from the lock (a package not listed there, e.g. on another Python, resolves freely).
 $(STAMP): pyproject.toml $(LOCK)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c $(LOCK) pip
+	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c $(LOCK) -e ".[$(EXTRAS)]"
 	@touch $(STAMP)
 
@@ -47,6 +47,7 @@ test-latest:   ## the suite against the newest releases the pyproject ranges all
 	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
 
 lock: $(STAMP)   ## re-resolve the newest versions the pyproject ranges allow into constraints.txt
+	$(PY) -m pip install -q pip-tools
 	$(PY) -m piptools compile --quiet --upgrade --strip-extras --no-emit-index-url --no-emit-find-links \
 	  --pip-args "--isolated" $(foreach e,$(subst $(comma), ,$(EXTRAS)),--extra $(e)) --output-file $(LOCK) pyproject.toml
 	$(MAKE) $(STAMP)
