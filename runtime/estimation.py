@@ -222,7 +222,7 @@ def _sda(A, G, X, tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray, in
     done = np.zeros(b, dtype=bool)
     active = np.arange(b)
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
         a, g, x = A[active], G[active], X[active]
         sol = np.linalg.solve(eye + g @ x, np.concatenate([a, g], axis=-1))
         inv_a, inv_g = sol[..., :n], sol[..., n:]

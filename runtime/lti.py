@@ -11,8 +11,8 @@ with ``Phi, Gamma`` from a zero-order hold over the sample period ``Ts`` (Matlab
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -280,7 +280,7 @@ def _polish(matrix_fn, s0: float, g0: float, r: int, normalize: bool,
     for _ in range(3):
         U, _, Vt = np.linalg.svd(as_matrix("matrix_fn(s)", matrix_fn(float(s_best))))
         u, v = U[:, r - 1], Vt[r - 1]
-        f = lambda s: float(u @ as_matrix("matrix_fn(s)", matrix_fn(float(s))) @ v)
+        f = lambda s, u=u, v=v: float(u @ as_matrix("matrix_fn(s)", matrix_fn(float(s))) @ v)
         h = 1e-7 * max(abs(s_best), bounds[1] - bounds[0], 1e-300)
         a, b = max(s_best - h, bounds[0]), min(s_best + h, bounds[1])
         if not f(a) * f(b) < 0.0:

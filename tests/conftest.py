@@ -7,7 +7,7 @@ import functools
 import pytest
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def derivation(name: str):
     from derive.pipeline import derive, load_model
 

@@ -452,7 +452,7 @@ def test_power_balance_along_trajectory(params):
                      ho.kinetic_energy(), modules="numpy")
     pv = [params[k] for k in ho.PARAM_NAMES]
     for qv, qdv, uv in _random_states(params, 2, seed=7):
-        def rhs(_t, z):
+        def rhs(_t, z, uv=uv):
             qdd, _ = ho.thesis_qdd(z[:6], z[6:12], uv, params)
             _, _, D, *_ = ho.evaluate_pieces(z[:6], z[6:12], params)
             return np.concatenate([z[6:12], qdd, [(D @ uv) @ z[6:12]]])

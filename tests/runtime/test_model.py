@@ -95,7 +95,7 @@ def test_bad_parameters(leonard):
     with pytest.raises(TypeError, match=r"takes 3 signals"):
         leonard.forward_dynamics(Q, QD)
     with pytest.raises(AttributeError, match=r"no function 'nope'.*mass_matrix"):
-        leonard.nope
+        _ = leonard.nope
     with pytest.raises(ValueError, match=r"inconsistent sample counts"):
         leonard.forward_dynamics.batch(np.zeros((4, 3)), np.zeros((5, 3)), np.zeros((4, 2)))
 

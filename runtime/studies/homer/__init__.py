@@ -2,19 +2,21 @@
 
 Parts (``python -m runtime report homer [--quick] [--only PART]``):
 
+=============== ================================================================================
 ``robustness``  Figs. 5 and 6: the 1.5 m circle (KWC 1, heading to the centre), true mass and
                 inertia 80..120 % of the controller's, Table II noise x0/1/2, latency 0 and
                 0.24 s (six periods of the 25 Hz controller), Table III gains, 100 runs per
                 combination; the latency models compared; constraint and energy drift over
                 one simulated hour; timings (compile, per run, all runs, the same loop in
                 Python step by step).
-``pd``, ``pid``  Figs. 10-17 simulated: the 1 m circle at KWC 0.5/0.75/1.0, 10 runs each, 50 Hz,
+``pd``, ``pid`` Figs. 10-17 simulated: the 1 m circle at KWC 0.5/0.75/1.0, 10 runs each, 50 Hz,
                 hardware PD gains (K_P 28, K_D 1) and Table IV PID gains.
 ``tuning``      Ch. VI, Table IV: Ziegler-Nichols automated, ultimate gain K_U and period P_U of
                 the straight line and the spin found by simulation, then eq. 6.11.
 ``frequency``   Ch. VII, Figs. 20 and 21: eq. 7.1 sinusoids on the line and the spin at KWC
                 0.75, acceleration truncated consistently (default) or naively (as the thesis).
 ``ekf``         :mod:`runtime.studies.homer.ekf`: the EKF against late, time-stamped measurements.
+=============== ================================================================================
 
 All numerics are :mod:`runtime.closed_loop` (one compiled closed-loop period, mapaccum over the
 horizon, map over runs), :mod:`runtime.trajectories` and :mod:`runtime.control`; this package

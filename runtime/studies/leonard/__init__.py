@@ -19,6 +19,7 @@ the model's signed distances are ``L_A = a - c``, ``L_B = b - c``, ``L_S = s - c
 Interpretation options (errata; a variant is named by all five, e.g.
 ``ke=printed,process_noise=printed,encoder_noise=wheel,estimator=predictor,covariance=posterior``):
 
+================= ==============================================================================
 ``ke``            L1: ``printed`` k_E = 1.344 (default, as the thesis computed), ``si`` 0.2139 V s/rad.
 ``process_noise`` L3: ``printed`` Gamma_d of eq. 87 (default), ``physical`` x-row sign of eq. 84.
 ``encoder_noise`` L4: ``wheel`` sigma_ENC on the wheel rate, as the vehicle-only output eq. 47
@@ -28,6 +29,7 @@ Interpretation options (errata; a variant is named by all five, e.g.
                   default of the time), ``current`` from x(k|k).  Closed loop only.
 ``covariance``    L5: ``posterior`` P-hat of eq. 88 (default: the estimate-error covariance the
                   text describes), ``prior`` P-bar of eq. 89.  Kalman tables only.
+================= ==============================================================================
 
 Everything numeric comes from the generated model and the generic runtime modules
 (:mod:`runtime.lti`, :mod:`runtime.estimation`, :mod:`runtime.control`, :mod:`runtime.ahp`);

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from typing import Sequence
+from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np

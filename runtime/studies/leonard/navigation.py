@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime import lti
 from runtime.control import dlqr, lqg_covariance
@@ -51,7 +52,7 @@ class Leonard:
         self._const = {n: self.model.param(n) for n in ("m", "W", "R", "N")}
 
     # ---- configurations -----------------------------------------------------------------
-    def params(self, c: np.ndarray, s: np.ndarray, b: np.ndarray | float = POS_B, *,
+    def params(self, c: ArrayLike, s: ArrayLike, b: ArrayLike = POS_B, *,
                V: float = V_NOMINAL, variant: Variant = DEFAULT) -> np.ndarray:
         """Parameter vectors (N, n_p) for C, S, B* at abscissae ``c``, ``s``, ``b`` (broadcast)."""
         c, s, b = (np.ravel(a) for a in np.broadcast_arrays(*(np.asarray(x, float) for x in (c, s, b))))

@@ -7,6 +7,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.optimize
@@ -79,7 +80,7 @@ class _Grids:
     mc_c: tuple[float, ...]
 
     @classmethod
-    def make(cls, quick: bool) -> "_Grids":
+    def make(cls, quick: bool) -> _Grids:
         if quick:
             return cls(41, 41, 161, 21, 11, 40, 400, 150, (0.0, BODY))
         return cls(101, 101, 481, 61, 101, 200, 1000, 200, (0.0, POS_S, BODY))
@@ -126,7 +127,7 @@ class _Builder:
         root = ahp.Node.from_dict(doc["hierarchy"])
         one = "method=eigen"
         for node in root.walk():
-            if not node.children:
+            if not node.children or node.judgments is None:
                 continue
             prefix = "ahp.level2" if node is root else f"ahp.level3.{node.name}"
             geo = np.exp(np.log(node.judgments).mean(axis=1))
@@ -404,7 +405,7 @@ class _Builder:
         for fw, key in ((True, "optimal_S.with_motors"), (False, "optimal_S.with_motors.backward")):
             cross, argmin, env = self.optimal_antenna(cases[fw])
             opt[fw] = (cross if cross is not None else argmin, env)
-            kw = {} if fw else {"thesis": 0.4064, "relation": "~", "unit": "m", "where":
+            kw: dict[str, Any] = {} if fw else {"thesis": 0.4064, "relation": "~", "unit": "m", "where":
                                 "Section 4.3.2 ('for both backward and forward motion'), "
                                 "line 1352 of the seed"}
             self.entry(key, {DEFAULT.name: opt[fw][0]},
@@ -587,7 +588,7 @@ _L6 = ("the printed x-dot cells do not follow from the table's own phi and phi-d
        "the formula of Section 4.2.1 (erratum L6)")
 
 
-def run_report(out: Path, quick: bool = False, only: str | None = None) -> "object":
+def run_report(out: Path, quick: bool = False, only: str | None = None) -> object:
     """Run the Leonard study and write ``out/report.md``, ``report.json`` and the figures.
 
     Parameters

@@ -54,7 +54,7 @@ class Variant:
         return ",".join(f"{k}={getattr(self, k)}" for k in OPTIONS)
 
     @classmethod
-    def parse(cls, name: str) -> "Variant":
+    def parse(cls, name: str) -> Variant:
         """Inverse of :attr:`name` (missing options take their defaults)."""
         kw = {}
         for part in filter(None, name.split(",")):
@@ -64,11 +64,11 @@ class Variant:
             kw[key] = val
         return cls(**kw)
 
-    def replace(self, **kw: str) -> "Variant":
+    def replace(self, **kw: str) -> Variant:
         return dataclasses.replace(self, **kw)
 
     @classmethod
-    def grid(cls, *options: str) -> list["Variant"]:
+    def grid(cls, *options: str) -> list[Variant]:
         """All variants over the named options, the others at their defaults (default first)."""
         for o in options:
             if o not in OPTIONS:

@@ -44,9 +44,10 @@ import json
 import os
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -144,11 +145,11 @@ def leonard_problem(Ts: float = 0.2, u_max: float = 24.0,
     F, G = load("leonard").linear_model_motor()
     Phi, Gamma = lti.c2d(F, G, Ts)
     P = scipy.linalg.solve_discrete_are(Phi, Gamma, Q1, Q2)
-    x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (F.shape[0],) or not np.all(np.isfinite(x0)):
+    start = np.asarray(x0, dtype=float)
+    if start.shape != (F.shape[0],) or not np.all(np.isfinite(start)):
         raise ValueError(f"leonard_problem: x0 must be {F.shape[0]} finite values, got {x0}")
     return BenchProblem(F, G, Phi, Gamma, Q1.copy(), Q2.copy(), 0.5 * (P + P.T), float(u_max),
-                        float(Ts), x0)
+                        float(Ts), start)
 
 
 def _linear_function(F: np.ndarray, G: np.ndarray) -> ca.Function:
@@ -191,7 +192,7 @@ def run_ours(prob: BenchProblem, N: int, n_steps: int = 200, repeats: int = 3,
     res = _closed_loop(prob, n_steps, repeats, make)
     res.failures = mpcs[-1].stats.fallbacks
     P_used = mpcs[-1].P_terminal
-    if not np.allclose(P_used, prob.P, rtol=1e-9, atol=1e-9 * np.abs(prob.P).max()):
+    if P_used is None or not np.allclose(P_used, prob.P, rtol=1e-9, atol=1e-9 * np.abs(prob.P).max()):
         raise RuntimeError("bench: our terminal weight differs from the DARE solution")
     return res
 
@@ -212,7 +213,7 @@ class _CasadiQP:
             g.append(ca.mtimes(ca.DM(prob.Phi), X[:, k]) + ca.mtimes(ca.DM(prob.Gamma), U[:, k])
                      - X[:, k + 1])
         z = ca.vertcat(ca.vec(X), ca.vec(U))
-        opts = {"osqp": {"eps_abs": EPS, "eps_rel": EPS, "verbose": False},
+        opts: dict[str, Any] = {"osqp": {"eps_abs": EPS, "eps_rel": EPS, "verbose": False},
                 "warm_start_primal": True, "warm_start_dual": True, "error_on_fail": False}
         self.solver = ca.qpsol("bench_qp", "osqp", {"x": z, "f": J, "g": ca.vertcat(*g)}, opts)
         n, m = z.numel(), (N + 1) * nx
@@ -284,7 +285,7 @@ def do_mpc_available() -> bool:
     return True
 
 
-def _do_mpc_controller(prob: BenchProblem, N: int):
+def _do_mpc_controller(prob: BenchProblem, N: int) -> _DoMPCStep:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         import do_mpc
@@ -311,15 +312,21 @@ def _do_mpc_controller(prob: BenchProblem, N: int):
     mpc.x0 = prob.x0.reshape(-1, 1)
     mpc.set_initial_guess()
 
-    def step(xk: np.ndarray) -> np.ndarray:
+    return _DoMPCStep(mpc)
+
+
+class _DoMPCStep:
+    """One do-mpc controller step, counting the steps IPOPT did not report success."""
+
+    def __init__(self, mpc: Any) -> None:
+        self.mpc, self.failures = mpc, 0
+
+    def __call__(self, xk: np.ndarray) -> np.ndarray:
         with warnings.catch_warnings():  # do-mpc calls numpy on casadi values (FutureWarning)
             warnings.simplefilter("ignore", FutureWarning)
-            u0 = mpc.make_step(xk.reshape(-1, 1)).ravel()
-        step.failures += not bool(mpc.solver_stats.get("success", False))
+            u0 = self.mpc.make_step(xk.reshape(-1, 1)).ravel()
+        self.failures += not bool(self.mpc.solver_stats.get("success", False))
         return u0
-
-    step.failures = 0
-    return step
 
 
 def run_do_mpc(prob: BenchProblem, N: int, n_steps: int = 200,

@@ -193,6 +193,7 @@ def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFun
         X[k] = np.concatenate([q, qd[:3]])
         t0 = time.perf_counter()
         if controller == "mpc":
+            assert mpc is not None  # built above
             u = mpc.step(X[k], ref.x[k:k + horizon + 1], ref.u[k:k + horizon])
             status.append(status_name(mpc.last_status))
             fb[k] = mpc.last_fallback
@@ -227,6 +228,7 @@ def homer_loop(model: GeneratedModel, ref: Reference, n_steps: int, hf: HomerFun
            "max_constraint_drift": float(drift.max()),
            "max_force_N": float(np.abs(U).max()), **_timing(times)}
     if controller == "mpc":
+        assert mpc is not None
         met["wrapper_drift"] = wrap_drift
         met.update(_mpc_stats(mpc))
     return ClosedLoopRun(ref.t[: n_steps + 1], X, U, times, status, fb, met,

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -225,6 +226,7 @@ def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
         U[k] = law(k, Z[k])
         times[k] = time.perf_counter() - t0
         if controller == "mpc":
+            assert mpc is not None  # built above
             status.append(status_name(mpc.last_status))
             fb[k] = mpc.last_fallback
         else:
@@ -239,6 +241,7 @@ def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
            "limit_active_steps": int(np.sum(np.any(np.abs(corr) >= LEONARD_LIMIT - 1e-4, axis=1))),
            "nominal_voltage_V": float(u0[0]), **_timing(times)}
     if controller == "mpc":
+        assert mpc is not None
         met.update(_mpc_stats(mpc))
     return ClosedLoopRun(ref.t[: n_steps + 1], Z, U, times, status, fb, met, {"cross_track": e})
 
@@ -339,7 +342,7 @@ def _noise_metrics(X: np.ndarray, DU: np.ndarray, burn_in: int) -> dict:
     x = X[:, 0, keep, burn_in:]
     du = DU[:, 0, keep, burn_in:]
     ix = LEONARD_STATES.index("x")
-    res = {"sigma_x_m": float(st["std"][0, ix]), "mean_x_m": float(st["mean"][0, ix]),
+    res: dict[str, Any] = {"sigma_x_m": float(st["std"][0, ix]), "mean_x_m": float(st["mean"][0, ix]),
            "rms_x_m": float(st["rms"][0, ix]), "diverged_runs": int(st["diverged"][0])}
     if keep.any():
         res.update({"max_abs_x_m": float(np.abs(x[ix]).max()),
@@ -410,7 +413,7 @@ def leonard_lqg_monte_carlo(model: GeneratedModel, n_runs: int = 20, n_steps: in
     nominal = np.zeros((T, 5))
     nominal[:, 0], nominal[:, 3] = V, V * np.arange(T) * LEONARD_TS
     u_ref = np.tile(d["u0"], (T, 1))
-    out = {}
+    out: dict[str, Any] = {}
     for ctrl in laws:
         if ctrl == "lqg":  # the study's compiled rollout, one CasADi call
             X, DU, _ = mc.simulate([0.0], n_runs=n_runs, n_steps=n_steps, seed=seed,

@@ -291,11 +291,11 @@ def run(out_dir: Path, quick: bool = False) -> dict:
     leo, hom = load("leonard"), load("homer")
     res = {}
     res["leonard"], ref_lane = _leonard_cases(leo, quick)
-    size = dict(n_runs=3, n_steps=120, burn_in=30) if quick else dict(n_runs=20, n_steps=300,
-                                                                       burn_in=50)
-    res["lqg"] = leonard_lqg_monte_carlo(leo, **size)
-    res["lqg_small"] = leonard_lqg_monte_carlo(leo, **size, noise_scale=SMALL_NOISE)
-    res["lqg_gps"] = leonard_lqg_monte_carlo(leo, **size, encoders=False)
+    n_runs, n_steps, burn_in = (3, 120, 30) if quick else (20, 300, 50)
+    for key, noise_scale, encoders in (("lqg", 1.0, True), ("lqg_small", SMALL_NOISE, True),
+                                       ("lqg_gps", 1.0, False)):
+        res[key] = leonard_lqg_monte_carlo(leo, n_runs=n_runs, n_steps=n_steps, burn_in=burn_in,
+                                           noise_scale=noise_scale, encoders=encoders)
     res["homer"] = _homer_cases(hom, quick)
     figs = [("mpc_leonard", _figure_leonard(res["leonard"], ref_lane),
              "Leonard, noise free: cross-track error and right-motor voltage correction, MPC "
