@@ -14,8 +14,14 @@ which minimizes ``|B u - v|^2 + damping^2 |u|^2`` and stays bounded (``|u| <= |v
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import scipy.linalg
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    from runtime.model import GeneratedModel, ParamsLike
 
 from runtime.validation import as_gain, as_vector, positive
 
@@ -72,7 +78,8 @@ def damped_least_squares(B: np.ndarray, v: np.ndarray, damping: float) -> np.nda
     return B.T @ scipy.linalg.solve(gram, v, assume_a="pos")
 
 
-def computed_torque(model, q, qd, q1dd_r, e, ed, Kp, Kd, p=None, cond_max: float = 1e8,
+def computed_torque(model: GeneratedModel, q: ArrayLike, qd: ArrayLike, q1dd_r: ArrayLike, e: ArrayLike,
+                    ed: ArrayLike, Kp: ArrayLike, Kd: ArrayLike, p: ParamsLike = None, cond_max: float = 1e8,
                     damping: float | None = None) -> np.ndarray:
     """Minimum-norm computed-torque PD input, guarded against singular configurations.
 

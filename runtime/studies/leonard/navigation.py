@@ -10,6 +10,7 @@ from numpy.typing import ArrayLike
 from runtime import lti
 from runtime.control import dlqr, lqg_covariance
 from runtime.estimation import (
+    CovarianceHistory,
     covariance_history,
     steady_state_kalman,
     steady_state_kalman_batch,
@@ -144,7 +145,7 @@ class Leonard:
         return H, np.diag([SIGMA_GPS**2, SIGMA_GPS**2, se**2, se**2])
 
     # ---- Kalman covariance sweeps --------------------------------------------------------
-    def kalman(self, c, s, b=POS_B, *, case: Case, variant: Variant = DEFAULT,
+    def kalman(self, c: ArrayLike, s: ArrayLike, b: ArrayLike = POS_B, *, case: Case, variant: Variant = DEFAULT,
                want: str | None = None) -> Sweep:
         """Steady-state Kalman standard deviations on the broadcast grid of ``c, s, b``.
 
@@ -183,7 +184,7 @@ class Leonard:
                      failed.reshape(shape))
 
     def convergence(self, c: float, s: float, *, case: Case, n_steps: int = 12,
-                    P0: np.ndarray | None = None, variant: Variant = DEFAULT):
+                    P0: np.ndarray | None = None, variant: Variant = DEFAULT) -> CovarianceHistory:
         """Covariance recursion from ``P0`` (Fig. 4.5); default ``P0 = I``."""
         P = self.params(c, s, V=case.V, variant=variant)
         Phi, _ = self.discrete(P, case.Ts, case.motor)

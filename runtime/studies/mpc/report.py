@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.model import GeneratedModel, load
+from runtime.report import Report
 
 from .homer import (
     _homer_case,
@@ -345,12 +346,12 @@ def demo() -> None:
               f"{m['limit_active_steps']} steps at the limit{extra}")
 
 
-def run_report(out: Path, quick: bool = False, only: str | None = None):
+def run_report(out: Path, quick: bool = False, only: str | None = None) -> Report:
     """``python -m runtime report mpc``: run :func:`run` and write ``report.md``/``report.json``.
 
     ``only`` is accepted for CLI symmetry; the MPC study has one part.
     """
-    from runtime.report import Report
+
 
     if only not in (None, "mpc"):
         raise ValueError(f"run_report: the MPC study has no part {only!r}")
