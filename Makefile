@@ -37,14 +37,15 @@ test: $(STAMP)   ## the whole suite except @pytest.mark.slow
 test-all: $(STAMP)   ## everything, including the slow exhaustive checks
 	$(PY) -m pytest -q -m "slow or not slow"
 
-test-latest:   ## the suite against the newest releases the pyproject ranges allow (drift seen early)
+test-latest:   ## the suite against the newest releases the pyproject ranges allow (drift seen early; PYTEST_ARGS=... to select)
 	@test -x $(LATEST)/bin/python || $(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install -q --upgrade pip
 	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
-	@grep -E '^[A-Za-z0-9]' $(LOCK) | sort -f > $(LATEST)/lock.txt
-	@$(LATEST)/bin/python -m pip freeze --exclude-editable | sort -f > $(LATEST)/now.txt
-	@echo "newer than the lock (< lock, > now):"; diff $(LATEST)/lock.txt $(LATEST)/now.txt | grep '^[<>]' || true
-	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
+	@grep -E '^[A-Za-z0-9]' $(LOCK) | tr 'A-Z_' 'a-z-' | sort > $(LATEST)/lock.txt
+	@$(LATEST)/bin/python -m pip freeze --exclude-editable | tr 'A-Z_' 'a-z-' | sort > $(LATEST)/now.txt
+	@echo "versions that differ from the lock (< lock, > now):"; \
+	  diff $(LATEST)/lock.txt $(LATEST)/now.txt | grep '^[<>]' || echo "  none"
+	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
 
 lock: $(STAMP)   ## re-resolve the newest versions the pyproject ranges allow into constraints.txt
 	$(PY) -m pip install -q pip-tools
