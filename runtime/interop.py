@@ -185,7 +185,9 @@ def to_do_mpc_model(model: GeneratedModel | str, function: str = "forward_dynami
         A loaded model or the name of one in ``generated/``.
     function : str
         A forward-dynamics function (:func:`dynamics_functions`: states ``q`` named by the
-        coordinates and ``qd`` named ``<coordinate>_d``, continuous time) or a linear model
+        coordinates and ``qd`` named ``<coordinate>_d``, continuous time; for a model with
+        no-slip constraints ``A(q) qd = 0`` holds along the solution when the initial speeds
+        satisfy it, up to integration drift) or a linear model
         (:func:`linear_models`: states named as in its linearization, deviations from the
         nominal trajectory).
     p : dict, array_like or None
