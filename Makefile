@@ -53,8 +53,8 @@ lock: $(STAMP)   ## re-resolve the newest versions the pyproject ranges allow in
 	  --pip-args "--isolated" $(foreach e,$(subst $(comma), ,$(EXTRAS)),--extra $(e)) --output-file $(LOCK) pyproject.toml
 	$(MAKE) $(STAMP)
 
-docs: $(STAMP)   ## the documentation site into docs/_build/html (warnings are errors)
-	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html
+docs: $(STAMP)   ## the documentation site into docs/_build/html (read afresh: warnings are errors)
+	$(PY) -m sphinx -E -W --keep-going -q -b html docs docs/_build/html
 
 models: $(STAMP)   ## regenerate generated/ (skips models whose derive/ sources are unchanged)
 	$(PY) -m derive

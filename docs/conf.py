@@ -58,16 +58,22 @@ def write_api_pages() -> None:
     """docs/api/generated/<module>.rst per module and the reference's table of contents."""
     out = DOCS / "api" / "generated"
     out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("*.rst"):
-        old.unlink()
-    lines = []
+    pages: dict[str, str] = {}
+    toc = []
     for package in PACKAGES:
-        lines += [".. toctree::", f"   :caption: {package}", "   :maxdepth: 1", ""]
+        toc += [".. toctree::", f"   :caption: {package}", "   :maxdepth: 1", ""]
         for name in modules(package):
-            (out / f"{name}.rst").write_text(f"{name}\n{'=' * len(name)}\n\n.. automodule:: {name}\n")
-            lines.append(f"   generated/{name}")
-        lines.append("")
-    (out / "toc.txt").write_text("\n".join(lines))
+            pages[f"{name}.rst"] = f"{name}\n{'=' * len(name)}\n\n.. automodule:: {name}\n"
+            toc.append(f"   generated/{name}")
+        toc.append("")
+    pages["toc.txt"] = "\n".join(toc)
+    for old in out.iterdir():  # modules that moved or went away
+        if old.name not in pages:
+            old.unlink()
+    for fname, text in pages.items():  # unchanged pages keep their time stamps (incremental builds)
+        path = out / fname
+        if not path.exists() or path.read_text() != text:
+            path.write_text(text)
 
 
 def nav(name: str) -> str:
