@@ -26,6 +26,7 @@ myst_enable_extensions = ["dollarmath"]
 myst_heading_anchors = 3
 html_theme = "alabaster"
 html_title = "eomc"
+html_theme_options = {"page_width": "1160px", "sidebar_width": "240px"}
 exclude_patterns = ["_build", "theses", "api/README.md"]
 nitpicky = False
 autodoc_default_options = {"members": True, "show-inheritance": True}

@@ -17,8 +17,8 @@ missing one raises an ``ImportError`` that says what to install (``pip install
     their values from ``p``.
 
 Using a generated function directly in your own CasADi code (``casadi.Opti``,
-integrators, acados-style OCPs) needs nothing from this module: see the documentation page
-"CasADi interop".
+integrators, acados-style OCPs) needs nothing from this module: see ``docs/interop.md`` and
+``examples/casadi_interop.py``.
 """
 
 from __future__ import annotations
