@@ -99,7 +99,7 @@ def _new(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="eomc", description="eomc runtime: generated models, studies and benchmarks.")
+    ap = argparse.ArgumentParser(prog="eomc", description="eomc: derive models into generated/, inspect them, run the studies and benchmarks.")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="summary of the generated models and a short run of the main studies")
     p.set_defaults(func=_demo)
