@@ -42,11 +42,11 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from runtime.studies.mpc import bench as B  # noqa: E402
 from runtime.model import load  # noqa: E402
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop  # noqa: E402
 from runtime.mpc_export import export_c  # noqa: E402
 from runtime.studies import mpc as S  # noqa: E402
+from runtime.studies.mpc import bench as B  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "embed_mpc"
 LANE_STEPS = 150

@@ -35,9 +35,9 @@ import numpy as np
 import pytest
 
 import runtime
+from runtime import trajectories as tr
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop, status_name
 from runtime.mpc_export import export_c
-from runtime import trajectories as tr
 from runtime.studies import mpc as S
 from runtime.studies.homer.setup import LIMITS
 
