@@ -12,12 +12,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import combinations
+from typing import TYPE_CHECKING
 
 import numpy as np
 import sympy as sp
 
 from .equations import Equations, Symbols, sample_states, solve_numeric, system_function
 from .model import Model, ModelError
+
+if TYPE_CHECKING:
+    from .spatial import Signals
 
 DEFAULT_TOL = 1e-10
 SYMBOLIC_MAX_COORDINATES = 4  # symbolic proofs of the reduced equations stay cheap up to here
@@ -41,7 +45,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], samples: int = 24,
-               seed: int = 0, tol: float = DEFAULT_TOL, signals=None) -> list[PairResult]:
+               seed: int = 0, tol: float = DEFAULT_TOL, signals: Signals | None = None) -> list[PairResult]:
     """Compare every method pair per mode; returns the worst residual of each comparison.
 
     Parameters
@@ -78,7 +82,7 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
             results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals, cfun)
             if n <= SYMBOLIC_MAX_COORDINATES and signals is None:
                 results += _reduced_symbolic(model, eqs["lagrange"], eqs["kane"], mode)
-        for meth, e in eqs.items():
+        for meth in eqs:
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
                                       _constraint_residual(model, states, sol[meth], cfun)))
     for r in results:

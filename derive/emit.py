@@ -90,7 +90,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
     if lag.sx is not None and md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
-        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.sx["f"])],
+        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.casadi["f"])],
             f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "
             "constraint manifold).")
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
@@ -135,9 +135,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
                     f"{[str(s) for s in lin.states[:len(lin.states) // 2]]}.")
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
-        names = list(lin.outputs)
-        mats = _as_sx(sig, [lin.outputs[k] for k in names])
-        add("output_matrix", [("p", p)], list(zip(names, mats)), "Linearized output matrices per sensor set.")
+        groups = list(lin.outputs)
+        mats = _as_sx(sig, [lin.outputs[k] for k in groups])
+        add("output_matrix", [("p", p)], list(zip(groups, mats)), "Linearized output matrices per sensor set.")
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]

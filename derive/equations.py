@@ -10,13 +10,18 @@ Systems are kept unsolved; they are solved numerically (cross-check) or in CasAD
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 import sympy as sp
 
 from .model import Force, Model, ModelError, T, Torque
+
+if TYPE_CHECKING:
+    from .spatial import Signals
 
 MODES = ("torque", "motor")
 
@@ -39,6 +44,13 @@ class Equations:
     pieces: dict = field(default_factory=dict)  # Lagrange: M, Mdot_qd, G, Q0, D, A, Adot_qd, T
     # the CasADi route (spatial models): matrix, rhs and the Lagrange pieces as SX; then matrix/rhs are None
     sx: dict | None = None
+
+    @property
+    def casadi(self) -> dict:
+        """The SX pieces of the CasADi route (a clear error for equations formed in SymPy)."""
+        if self.sx is None:
+            raise ValueError(f"{self.method} equations ({self.mode}) were formed in SymPy: no SX pieces")
+        return self.sx
 
 
 @dataclass
@@ -118,7 +130,8 @@ def linear_split(exprs: sp.Matrix, unknowns: list) -> tuple[sp.Matrix, sp.Matrix
     return matrix, rhs
 
 
-def sample_states(model: Model, rng: np.random.Generator, count: int, signals=None) -> list[dict]:
+def sample_states(model: Model, rng: np.random.Generator, count: int,
+                  signals: Signals | None = None) -> list[dict]:
     """Random states on the constraint manifold and random parameter sets.
 
     The first samples use the defaults and the model's ``crosscheck_parameters`` sets exactly;
@@ -217,11 +230,14 @@ def nominal_guess(model: Model) -> list:
     return out
 
 
-def system_function(model: Model, eqs: Equations, signals=None):
+def system_function(model: Model, eqs: Equations,
+                    signals: Signals | None = None) -> Callable[..., tuple[np.ndarray, ...]]:
     """(q, qd, u, p) -> (K, r) as numpy arrays: an SX function on the CasADi route, lambdify otherwise."""
     if eqs.sx is not None:
         import casadi as ca
 
+        if signals is None:
+            raise ValueError(f"{eqs.method} equations ({eqs.mode}) are SX: their signals are needed")
         f = ca.Function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
                         [eqs.sx["matrix"], eqs.sx["rhs"]])
         return lambda q, qd, u, p: tuple(np.asarray(v.full(), dtype=float) for v in f(q, qd, u, p))
@@ -231,7 +247,7 @@ def system_function(model: Model, eqs: Equations, signals=None):
 
 
 def solve_numeric(model: Model, eqs: Equations, samples: list[dict], u_values: list[np.ndarray],
-                  signals=None) -> list[np.ndarray]:
+                  signals: Signals | None = None) -> list[np.ndarray]:
     """Solve ``matrix z = rhs`` at each sample; returns z per sample (qdd first, then lam)."""
     f = system_function(model, eqs, signals)
     out = []

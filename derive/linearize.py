@@ -12,12 +12,18 @@ accelerations) unless the model gives them; time-varying nominals are evaluated 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import sympy as sp
 
 from .equations import Equations, Symbols
-from .model import T, Model, ModelError
+from .model import Model, ModelError, T
 from .sym2casadi import SympyToCasADi
+
+if TYPE_CHECKING:
+    import casadi as ca
+
+    from .spatial import Signals
 
 
 @dataclass
@@ -119,7 +125,7 @@ def _nominal_inputs(model: Model, lin, eqs: Equations, K, r, nominal: dict, ind:
 
 
 # ---- the CasADi route: exact AD Jacobians of the SX equations -----------------------------
-def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
+def linearize_sx(model: Model, eqs: Equations, sig: Signals) -> LinearModel:
     """Linearize SX equations about ``model.linearization`` by algorithmic differentiation.
 
     States are independent coordinates and independent speeds (dependent coordinates follow the
@@ -133,6 +139,8 @@ def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
     from .spatial import projection
 
     lin = model.linearization
+    if lin is None:
+        raise ModelError(f"model {model.name!r} declares no nominal trajectory to linearize about")
     _check_nominal(model, lin)
     sym = Symbols.of(model)
     n, m = len(model.q), model.n_constraints
@@ -154,15 +162,22 @@ def linearize_sx(model: Model, eqs: Equations, sig) -> LinearModel:
     E = ca.SX.zeros(n, len(qind))
     for j, i in enumerate(qind):
         E[i, j] = 1
+    missing = ModelError(f"model {model.name!r}: the signals carry no constraint rows to linearize with")
     if qdep:
+        if sig.holonomic is None:
+            raise missing
         Jf = ca.substitute(ca.jacobian(sig.holonomic, sig.q), sig.q, q0)
         E[qdep, :] = -ca.solve(Jf[:, qdep], Jf[:, qind])  # tangent of the constraint manifold
     q = q0 + E @ delta
-    qd = projection(ca.substitute(sig.A, sig.q, q), ind, [i for i in range(n) if i not in ind]) @ (qd0[ind] + nu) \
-        if m else qd0 + nu
+    if m:
+        if sig.A is None:
+            raise missing
+        qd = projection(ca.substitute(sig.A, sig.q, q), ind, [i for i in range(n) if i not in ind]) @ (qd0[ind] + nu)
+    else:
+        qd = qd0 + nu
     u0 = _nominal_inputs_sx(model, lin, eqs, sig, q0, qd0)
-    K = ca.substitute(eqs.sx["matrix"], ca.vertcat(sig.q, sig.qd), ca.vertcat(q, qd))
-    r = ca.substitute(eqs.sx["rhs"], ca.vertcat(sig.q, sig.qd, sig.u[eqs.mode]), ca.vertcat(q, qd, u0 + du))
+    K = ca.substitute(eqs.casadi["matrix"], ca.vertcat(sig.q, sig.qd), ca.vertcat(q, qd))
+    r = ca.substitute(eqs.casadi["rhs"], ca.vertcat(sig.q, sig.qd, sig.u[eqs.mode]), ca.vertcat(q, qd, u0 + du))
     z = solve_kkt(K, r, n, m)
     xdot = ca.vertcat(qd[qind], z[ind])
     X = ca.vertcat(delta, nu)
@@ -202,7 +217,7 @@ def _nominal_inputs_sx(model: Model, lin, eqs: Equations, sig, q0, qd0):
         [sp.Matrix(_nominal_input_values(lin, eqs)) if eqs.inputs else sp.zeros(0, 1)])[0]
     ind, _ = model.speed_indices()
     n, m = len(model.q), model.n_constraints
-    z = solve_kkt(eqs.sx["matrix"], eqs.sx["rhs"], n, m)
+    z = solve_kkt(eqs.casadi["matrix"], eqs.casadi["rhs"], n, m)
     f = ca.Function("acc", [sig.q, sig.qd, sig.u[eqs.mode], sig.p], [z[ind]])
     pv = [model.defaults[s] for s in model.param_symbols]
     fq = ca.Function("nom", [sig.p], [q0, qd0, u0])
@@ -253,7 +268,7 @@ def _check_closed(model: Model, F, G, pick: list[int], sig, full: list) -> None:
                              f"rate of {full[pick[i]]} ({block[i, j]:.3e}); keep it among the states")
 
 
-def second_order_split(model: Model, F, G, sig, spec: dict) -> dict:
+def second_order_split(model: Model, F: ca.SX, G: ca.SX, sig: Signals, spec: dict) -> dict:
     """``M qdd + s C1 qd + (g K0 + s^2 K2) q = u`` from ``Xdot = F X + G u`` with X = [q, qd].
 
     ``M = (G_lower)^-1``; the damping and stiffness blocks are differentiated with respect to the

@@ -108,7 +108,7 @@ class Holonomic:
 
     name: str
     expr: sp.Expr
-    dependent: object
+    dependent: sp.Function  # the coordinate (a dynamic symbol of time)
     reaction: tuple | None = None
 
 
@@ -278,7 +278,7 @@ class Model:
 
     def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, izz: sp.Expr = 0,
              ixx: sp.Expr = 0, iyy: sp.Expr = 0, ixy: sp.Expr = 0, iyz: sp.Expr = 0, izx: sp.Expr = 0,
-             inertia_dyadic=None) -> Body:
+             inertia_dyadic: Dyadic | None = None) -> Body:
         """A rigid body with its central inertia: the six tensor entries in its own frame, or any
         central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame fixed in the body)."""
         comps = (ixx, iyy, izz, ixy, iyz, izx)
@@ -309,7 +309,8 @@ class Model:
                              f"{acceleration}); declare the field once")
         self.gravity_field = acceleration
 
-    def holonomic(self, name: str, expr: sp.Expr, dependent, reaction: tuple | None = None) -> None:
+    def holonomic(self, name: str, expr: sp.Expr, dependent: sp.Function,
+                  reaction: tuple | None = None) -> None:
         """A configuration constraint ``expr(q) = 0`` fixing the coordinate ``dependent``.
 
         The velocity and acceleration forms are derived. ``reaction`` = (point, direction,
@@ -330,7 +331,7 @@ class Model:
         return radius * down / sp.sqrt(1 - normal.dot(a) ** 2)
 
     def rolling_disc(self, name: str, body: str, centre: Point, axis: Vector, radius: sp.Expr,
-                     normal: Vector | None = None, dependent=None) -> RollingDisc:
+                     normal: Vector | None = None, dependent: sp.Function | None = None) -> RollingDisc:
         """A thin wheel (body ``body``, centre ``centre``, ``axis`` fixed in the body) rolling
         without slip on the ground plane through the origin with normal ``normal`` (an inertial
         axis pointing into the ground; default: the inertial z axis).
@@ -340,8 +341,9 @@ class Model:
         fixing ``dependent`` when the coordinates leave the height free, or a :class:`Support`
         when they already place the wheel on the ground.
         """
-        normal = self.frame.z if normal is None else normal
-        tangents = [e for e in (self.frame.x, self.frame.y, self.frame.z) if normal.dot(e) == 0]
+        N = self.inertial
+        normal = N.z if normal is None else normal
+        tangents = [e for e in (N.x, N.y, N.z) if normal.dot(e) == 0]
         if len(tangents) != 2:
             raise ModelError(f"model {self.name!r}: rolling disc {name!r}: the ground normal {normal} must be an "
                              "axis of the inertial frame")

@@ -6,13 +6,14 @@ import importlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from . import spatial
 from .crosscheck import PairResult, crosscheck
 from .equations import MODES, Equations, has_mode
 from .linearize import LinearModel, linearize, linearize_sx
 from .methods import kane, lagrange, newton_euler
 from .model import Model, ModelError
-from . import spatial
 
 METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
 MODELS_DIR = Path(__file__).parent / "models"
@@ -25,7 +26,7 @@ class Derivation:
     residuals: list[PairResult]
     linear: dict = field(default_factory=dict)  # mode -> LinearModel
     skipped: dict = field(default_factory=dict)  # method -> why it does not apply
-    signals: object = None  # spatial.Signals on the CasADi route (the equations are SX in these)
+    signals: Any = None  # spatial.Signals on the CasADi route (the equations are SX in these)
     timings: dict = field(default_factory=dict)  # stage -> seconds (never written into the manifest)
 
     def lagrange(self, mode: str) -> Equations:
@@ -132,8 +133,8 @@ def _mass_functions(model: Model, lag: Equations, signals):
     if signals is not None:
         import casadi as ca
 
-        fm = ca.Function("M", [signals.q, signals.p], [lag.sx["M"]])
-        fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p], [ca.substitute(lag.sx["M_eff"], signals.qdd, 0 * signals.qdd)])
+        fm = ca.Function("M", [signals.q, signals.p], [lag.casadi["M"]])
+        fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p], [ca.substitute(lag.casadi["M_eff"], signals.qdd, 0 * signals.qdd)])
         return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
     import sympy as sp
 

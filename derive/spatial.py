@@ -22,16 +22,17 @@ Per body, with ``J`` the Jacobians with respect to the speeds (the partial veloc
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
 import sympy as sp
-from sympy.physics.mechanics import ReferenceFrame
-from sympy.physics.vector import Vector
+from sympy.physics.mechanics import Point, ReferenceFrame
+from sympy.physics.vector import Dyadic, Vector
 
 from .equations import Equations, Symbols, mode_inputs, mode_loads
 from .methods.newton_euler import NotApplicable  # one "method does not apply" error for both routes
-from .model import GROUND, T, Model, ModelError
+from .model import GROUND, Model, ModelError, T
 from .sym2casadi import SympyToCasADi
 
 
@@ -51,7 +52,7 @@ class Signals:
     holonomic: ca.SX | None = None
 
     @classmethod
-    def of(cls, model: Model, modes: list[str]) -> "Signals":
+    def of(cls, model: Model, modes: list[str]) -> Signals:
         n = len(model.q)
         q, qd, qdd = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("qdd", n)
         p = ca.SX.sym("p", len(model.parameters))
@@ -63,7 +64,7 @@ class Signals:
         base.update({s: p[i] for i, s in enumerate(model.param_symbols)})
         return cls(q, qd, qdd, p, u, base, inputs)
 
-    def converter(self, d_or_mode, mode: str | None = None) -> SympyToCasADi:
+    def converter(self, d_or_mode: Any, mode: str | None = None) -> SympyToCasADi:
         """Converter for plain-symbol expressions of a mode (``converter(d, mode)`` also accepted)."""
         mode = d_or_mode if mode is None else mode
         mapping = dict(self.base)
@@ -112,7 +113,7 @@ class Lowering:
             out += self.rotation(frame) @ self.scalars(list(comps))
         return out
 
-    def dyadic(self, dy, frame: ReferenceFrame) -> ca.SX:
+    def dyadic(self, dy: Dyadic, frame: ReferenceFrame) -> ca.SX:
         """Inertial components of a dyadic given by its matrix in ``frame``."""
         R = self.rotation(frame)
         return R @ self._mat(dy.to_matrix(frame)) @ R.T
@@ -158,7 +159,7 @@ class Kinematics:
         self.loads = [(body, None if kind == "torque" else self.position(point), self.low.vector(vec))
                       for kind, point, vec, body in mode_loads(model, mode)]
 
-    def position(self, point) -> ca.SX:
+    def position(self, point: Point) -> ca.SX:
         return self.low.vector(point.pos_from(self.model.origin))
 
     def material_velocity(self, rP: ca.SX, body: str) -> ca.SX:
@@ -342,7 +343,7 @@ def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[
     is formed and solved (never the n x n mass matrix).
     """
     sig = kin.sig
-    q, qd = sig.q, sig.qd
+    qd = sig.qd
     n = qd.shape[0]
     c = ca.SX.zeros(n, 1)
     if dep:
@@ -439,18 +440,18 @@ def newton_euler(kin: Kinematics) -> Equations:
         rows += [fr[0], fr[1], mr[2]] if planar else [fr, mr]
     if m:
         rows.append(kin.A @ qdd + kin.Adot_qd)
-    rows = ca.vertcat(*rows)
+    stacked = ca.vertcat(*rows)
     # rows that vanish identically (a body that cannot turn or leave the plane, with nothing acting
     # there: a particle's moment rows) carry no information
-    rows = ca.vertcat(*[rows[i] for i in range(rows.shape[0]) if not rows[i].is_zero()])
+    eqs = ca.vertcat(*[stacked[i] for i in range(stacked.shape[0]) if not stacked[i].is_zero()])
     z = ca.vertcat(qdd, lam, *extra)
-    if rows.shape[0] != z.shape[0]:
+    if eqs.shape[0] != z.shape[0]:
         per = "3 per planar body" if planar else "6 per body"
-        raise NotApplicable(f"model {md.name!r}: Newton-Euler has {rows.shape[0]} non-trivial equations (up to "
+        raise NotApplicable(f"model {md.name!r}: Newton-Euler has {eqs.shape[0]} non-trivial equations (up to "
                             f"{per}, + {m} constraints) for {z.shape[0]} unknowns ({n} accelerations, {m} constraint reactions, "
                             f"{z.shape[0] - n - m} joint and support reactions); declare the joints (with axes) "
                             "and supports that hold each body")
-    K, rhs = _split(-rows, z)
+    K, rhs = _split(-eqs, z)
     return Equations("newton_euler", kin.mode, n, m, None, None, sig.inputs[kin.mode], sx={"matrix": K, "rhs": rhs})
 
 

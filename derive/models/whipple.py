@@ -20,7 +20,7 @@ import math
 
 from sympy.physics.mechanics import inertia
 
-from derive.model import T, Linearization, Model
+from derive.model import Linearization, Model, T
 
 
 def build() -> Model:

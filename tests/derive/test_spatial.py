@@ -16,7 +16,7 @@ from sympy.physics.mechanics import inertia
 
 import runtime
 from derive.emit import write
-from derive.model import T, Linearization, Model, ModelError
+from derive.model import Linearization, Model, ModelError, T
 from derive.pipeline import derive
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import runtime
-from derive.model import T, ModelError
+from derive.model import ModelError, T
 from derive.pipeline import derive, load_model
 from tests.oracles import whipple_benchmark as oracle
 
