@@ -53,6 +53,27 @@ def test_statespace_carries_the_generated_matrices_and_manifest_names(leo, funct
     assert sys_.input_labels == leo.manifest["inputs"][mode]
 
 
+def _linear_functions() -> list[tuple[str, str]]:
+    from runtime.model import GENERATED
+
+    names = sorted(f.parent.name for f in GENERATED.glob("*/manifest.json"))
+    return [(m, f) for m in names for f in interop.linear_models(m)]
+
+
+@pytest.mark.parametrize("model, function", _linear_functions())
+def test_every_linear_model_of_every_generated_model_converts(model, function):
+    md = load(model)
+    mode = interop.linear_models(md)[function]
+    F, G = md.function(function)()
+    for Ts in (None, 0.05):
+        ss = interop.to_statespace(md, function, Ts=Ts)
+        A, B = (F, G) if Ts is None else lti.c2d(F, G, Ts)
+        np.testing.assert_array_equal(ss.A, A)
+        np.testing.assert_array_equal(ss.B, B)
+        assert ss.state_labels == md.manifest["linearization"][mode]["states"]
+        assert ss.input_labels == md.manifest["inputs"][mode]
+
+
 def test_output_groups_take_their_rows_and_names(leo):
     H_gps, H_enc = leo.output_matrix()
     gps = interop.to_statespace("leonard", outputs="H_gps")
