@@ -144,7 +144,7 @@ def _export_qp(mpc: LTVMPC, folder: Path) -> None:
     dist = importlib.metadata.distribution("osqp")  # Apache-2.0: its licence goes with its code
     licences = sorted(str(f) for f in dist.files or () if f.name.startswith("LICENSE"))
     if licences:
-        shutil.copyfile(dist.locate_file(licences[0]), folder / "LICENSE")
+        shutil.copyfile(str(dist.locate_file(licences[0])), folder / "LICENSE")
 
 
 # --------------------------------------------------------------------------- data

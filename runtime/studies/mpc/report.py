@@ -351,8 +351,6 @@ def run_report(out: Path, quick: bool = False, only: str | None = None) -> Repor
 
     ``only`` is accepted for CLI symmetry; the MPC study has one part.
     """
-
-
     if only not in (None, "mpc"):
         raise ValueError(f"run_report: the MPC study has no part {only!r}")
     out = Path(out)

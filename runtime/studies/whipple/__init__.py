@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.report import Report
+
 from .analysis import PUBLISHED, benchmark, eigenvalues, stability_bounds
 from .simulation import lean_run
 
@@ -24,7 +26,7 @@ PARTS = ("matrices", "eigenvalues", "simulation")
 WHERE = "Meijaard, Papadopoulos, Ruina, Schwab (2007), Proc. R. Soc. A 463, section 4 and Table 2"
 
 
-def run_report(out: Path, quick: bool = False, only: str | None = None):
+def run_report(out: Path, quick: bool = False, only: str | None = None) -> Report:
     """Run the study and write ``out/report.md``, ``report.json`` and the figures.
 
     Parameters
@@ -43,7 +45,6 @@ def run_report(out: Path, quick: bool = False, only: str | None = None):
     if only is not None and only not in PARTS:
         raise ValueError(f"run_report: only must be one of {PARTS}, got {only!r}")
     from runtime.model import load
-    from runtime.report import Report
 
     model = load("whipple")
     rep = Report("whipple", "Whipple bicycle: the Meijaard et al. (2007) benchmark from the generated model")
@@ -147,7 +148,7 @@ def _simulation(model, rep, quick: bool) -> None:
 
 
 def envelope_ratio(run: dict) -> float:
-    """max |phi| over the last quarter of a run divided by that over the first quarter."""
+    """``max |phi|`` over the last quarter of a run divided by that over the first quarter."""
     t, phi = run["t"], np.abs(run["phi"])
     quarter = t[-1] / 4
     return float(phi[t >= t[-1] - quarter].max() / phi[t <= quarter].max())

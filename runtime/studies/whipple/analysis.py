@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import brentq
+
+from runtime.model import GeneratedModel, ParamsLike
 
 # Published values (Meijaard et al. 2007, section 4): the targets the report compares against.
 PUBLISHED = {
@@ -14,12 +17,12 @@ PUBLISHED = {
 }
 
 
-def benchmark(model, p=None) -> dict:
+def benchmark(model: GeneratedModel, p: ParamsLike = None) -> dict:
     """``{"M", "C1", "K0", "K2"}`` from the generated ``benchmark_matrices`` (parameters: None, dict or vector)."""
     return dict(zip(("M", "C1", "K0", "K2"), model.benchmark_matrices(p=p)))
 
 
-def eigenvalues(model, speeds, p: dict | None = None) -> np.ndarray:
+def eigenvalues(model: GeneratedModel, speeds: ArrayLike, p: dict | None = None) -> np.ndarray:
     """Eigenvalues of ``linear_model`` (states [phi, delta, phidot, deltadot]) at each speed: (len, 4) complex."""
     out = []
     for v in np.atleast_1d(speeds):
@@ -28,7 +31,7 @@ def eigenvalues(model, speeds, p: dict | None = None) -> np.ndarray:
     return np.array(out)
 
 
-def stability_bounds(model, p: dict | None = None) -> tuple[float, float]:
+def stability_bounds(model: GeneratedModel, p: dict | None = None) -> tuple[float, float]:
     """Weave and capsize speeds: zero crossings of the weave pair's real part and of the capsize eigenvalue.
 
     Brackets: weave between 2 and 5.5 m/s, capsize between 5.5 and 9 m/s (where the benchmark
