@@ -30,8 +30,9 @@ import subprocess
 import tempfile
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -99,8 +100,9 @@ def make_function(name: str, inputs: Sequence, outputs: Sequence, *, jit: bool =
     casadi.Function
     """
     outs = [ca.densify(o) for o in outputs] if dense else list(outputs)
-    names = [list(in_names), list(out_names)] if in_names is not None and out_names is not None else []
-    plain = ca.Function(name, list(inputs), outs, *names)
+    named = in_names is not None and out_names is not None
+    ins, n_in, n_out = list(inputs), list(in_names or ()), list(out_names or ())
+    plain = ca.Function(name, ins, outs, n_in, n_out) if named else ca.Function(name, ins, outs)
     if not jit:
         return plain
     external = [g.name() for g in plain.find_functions() if g.class_name() == "External"]
@@ -109,14 +111,15 @@ def make_function(name: str, inputs: Sequence, outputs: Sequence, *, jit: bool =
                       "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
         return plain
     try:
-        return ca.Function(name, list(inputs), outs, *names, jit_options(tuple(flags)))
+        opts = jit_options(tuple(flags))
+        return ca.Function(name, ins, outs, n_in, n_out, opts) if named else ca.Function(name, ins, outs, opts)
     except RuntimeError as exc:  # no compiler: the VM gives the same numbers, slower
         warnings.warn(f"{name}: JIT compilation failed ({exc}); using CasADi's virtual machine",
                       RuntimeWarning, stacklevel=2)
         return plain
 
 
-def symbol_type(f: ca.Function):
+def symbol_type(f: ca.Function) -> Any:
     """``casadi.SX`` when ``f`` can be evaluated on SX symbols (fast VM), else ``casadi.MX``."""
     try:
         f(*[ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())])
@@ -142,7 +145,8 @@ def function_dims(f: ca.Function) -> tuple[int, int]:
 
 
 # --------------------------------------------------------------------------- buffered calls
-def bind_buffers(f: ca.Function, inputs: Sequence[np.ndarray], outputs: Sequence[np.ndarray]):
+def bind_buffers(f: ca.Function, inputs: Sequence[np.ndarray],
+                 outputs: Sequence[np.ndarray]) -> tuple[Any, Callable[[], None]]:
     """``f.buffer()`` bound to caller-owned contiguous float arrays: ``(buffer, evaluate)``.
 
     Calling ``evaluate()`` reads ``inputs`` and writes ``outputs`` in place (column-major
@@ -150,10 +154,20 @@ def bind_buffers(f: ca.Function, inputs: Sequence[np.ndarray], outputs: Sequence
     """
     buf, evaluate = f.buffer()
     for i, b in enumerate(inputs):
-        buf.set_arg(i, memoryview(b))
+        bind(buf.set_arg, i, b)
     for i, b in enumerate(outputs):
-        buf.set_res(i, memoryview(b))
+        bind(buf.set_res, i, b)
     return buf, evaluate
+
+
+def bind(setter: Callable[..., None], i: int, array: np.ndarray) -> None:
+    """Bind the memory of ``array`` as argument or result ``i`` of a ``casadi.FunctionBuffer``.
+
+    ``setter`` is the buffer's ``set_arg`` or ``set_res``. CasADi's wrapper takes the byte
+    size from the buffer itself; its type stub lists it as a separate argument, hence the
+    untyped ``setter``.
+    """
+    setter(i, array.data)
 
 
 class BufferedFunction:
@@ -247,7 +261,8 @@ def compile_c(f: ca.Function, cache: Path | str | None = None, flags: Sequence[s
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     gen.add(f)
     source = gen.dump()
-    key = hashlib.sha256("\0".join([source, " ".join(flags), compiler, ca.__version__]).encode()).hexdigest()[:20]
+    version = ca.__version__  # type: ignore[attr-defined]  # (missing from CasADi's stubs)
+    key = hashlib.sha256("\0".join([source, " ".join(flags), compiler, version]).encode()).hexdigest()[:20]
     folder = cache_folder(cache)
     lib = folder / f"{name}_{key}.so"
     cached = lib.exists()

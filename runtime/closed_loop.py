@@ -25,10 +25,12 @@ compiled function, so a whole study compiles once.
 
 Latency models (how the controller uses a late measurement):
 
-``stamped``            against the reference at the measurement's own time stamp (default);
-``current_reference``  against the current reference (a lead error of about velocity x delay);
-``all_late``           as ``stamped``, with the onboard readings delayed too (the input
-                       allocation then uses stale caster configurations).
+===================== =====================================================================
+``stamped``           against the reference at the measurement's own time stamp (default);
+``current_reference`` against the current reference (a lead error of about velocity x delay);
+``all_late``          as ``stamped``, with the onboard readings delayed too (the input
+                      allocation then uses stale caster configurations).
+===================== =====================================================================
 
 A run is *diverged* when a true tracking-error group leaves the workspace bound (or the state
 turns non-finite) or when the limiter acts for ``saturation_time`` seconds in a row.
@@ -48,19 +50,22 @@ trajectory (MPC, LQR and PD loops, the EKF-fed loop of a study).
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Mapping, Sequence
+from typing import Literal
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime.casadi_tools import compile_c, mapaccum_nested
 from runtime.control_laws import computed_torque
 from runtime.model import GeneratedModel, ParamsLike
 from runtime.plant import ConstrainedPlant
-from runtime.validation import as_gain, as_samples, as_vector, period as check_period, positive
+from runtime.validation import as_gain, as_samples, as_vector, positive
+from runtime.validation import period as check_period
 
 __all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES"]
 
@@ -424,7 +429,8 @@ class ClosedLoop:
         return self._batches[key]
 
     # ------------------------------------------------------------------ inputs
-    def initial_state(self, q0, reference_row, Ts: float, nu0=None, p: ParamsLike = None) -> np.ndarray:
+    def initial_state(self, q0: ArrayLike, reference_row: ArrayLike, Ts: float, nu0: ArrayLike | None = None,
+                      p: ParamsLike = None) -> np.ndarray:
         """Loop state at ``t = 0`` with a delay line as if the plant had rested at ``q0`` before.
 
         Parameters
@@ -468,7 +474,8 @@ class ClosedLoop:
                                *gains, sigma, np.asarray(flags, dtype=float)])
 
     # ------------------------------------------------------------------ simulate
-    def simulate(self, q0, reference, runs: Sequence[Run], *, Ts: float, nu0=None,
+    def simulate(self, q0: ArrayLike, reference: ArrayLike, runs: Sequence[Run], *, Ts: float,
+                 nu0: ArrayLike | None = None,
                  workspace: float = 0.5, saturation_time: float = 1.0, trace: bool = False,
                  chunk: int = 250, executor: Executor | None = None) -> Results:
         """Simulate every run over the reference's horizon, ``K`` controller periods.
@@ -570,7 +577,8 @@ class ClosedLoop:
 
 
     # ------------------------------------------------------------------ reference implementation
-    def simulate_python(self, q0, reference, run: Run, *, Ts: float, nu0=None) -> ClosedLoopRun:
+    def simulate_python(self, q0: ArrayLike, reference: ArrayLike, run: Run, *, Ts: float,
+                        nu0: ArrayLike | None = None) -> ClosedLoopRun:
         """The same loop written step by step in Python over the runtime's API (slow).
 
         Every period calls the generated functions one at a time through
@@ -600,7 +608,7 @@ class ClosedLoop:
         line = [x0["buf"][i * self.n_sample:(i + 1) * self.n_sample] for i in range(self.max_latency)]
         W = np.random.default_rng(run.seed).standard_normal((R.shape[0], 2 * k))
         ei, L, h = np.zeros(k), run.latency_steps, Ts / self.substeps
-        log = {n: [] for n in ("e", "ed", "u", "saturated", "q", "qd")}
+        log: dict[str, list] = {n: [] for n in ("e", "ed", "u", "saturated", "q", "qd")}
         zs = []
         for j, r in enumerate(R):
             zs.append(z)

@@ -23,13 +23,14 @@ import json
 import math
 import threading
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from runtime.casadi_tools import bind_buffers
+from runtime.casadi_tools import bind, bind_buffers
 
 
 def _generated_root() -> Path:
@@ -75,7 +76,7 @@ def available_models(root: Path | str | None = None) -> list[str]:
     return sorted(m.parent.name for m in folder.glob("*/manifest.json"))
 
 
-def load(name: str, root: Path | str | None = None, backend: str = "auto", check_stale: bool = True) -> "GeneratedModel":
+def load(name: str, root: Path | str | None = None, backend: str = "auto", check_stale: bool = True) -> GeneratedModel:
     """Load ``generated/<name>``.
 
     Parameters
@@ -127,14 +128,14 @@ class GeneratedModel:
         """Names of the generated functions."""
         return list(self._functions)
 
-    def function(self, name: str) -> "GeneratedFunction":
+    def function(self, name: str) -> GeneratedFunction:
         try:
             return self._functions[name]
         except KeyError:
             raise AttributeError(f"model {self.name!r} has no function {name!r}; it has: "
                                  f"{', '.join(self._functions)}") from None
 
-    def __getattr__(self, name: str) -> "GeneratedFunction":
+    def __getattr__(self, name: str) -> GeneratedFunction:
         if name.startswith("_"):
             raise AttributeError(name)
         return self.function(name)
@@ -266,8 +267,10 @@ class GeneratedFunction:
                         bufs[-1][:] = self.model.params
                         self._p_custom = False
                 else:  # a full vector goes straight in (the reduction below checks it is finite)
-                    fast = p.__class__ is np.ndarray and p.shape == shapes[-1] and p.dtype.kind != "c"
-                    bufs[-1][:] = p if fast else self.model.param_vector(p)
+                    if type(p) is np.ndarray and p.shape == shapes[-1] and p.dtype.kind != "c":
+                        bufs[-1][:] = p
+                    else:
+                        bufs[-1][:] = self.model.param_vector(p)
                     self._p_custom = True
             if not math.isfinite(np.add.reduce(self._inall)):
                 self._report_nonfinite()
@@ -283,7 +286,7 @@ class GeneratedFunction:
         for name, b in zip(self.in_names, self._inbufs):
             _finite(b, f"{self.model.name}.{self.name}: input {name!r}")
 
-    def batch(self, *args, p: ParamsLike = None):
+    def batch(self, *args: Any, p: ParamsLike = None) -> Any:
         """Evaluate over many samples in one compiled call (CasADi map through a buffer).
 
         Each signal is ``(N, size)`` (or ``(size,)`` to share it); ``p`` is one parameter set
@@ -330,7 +333,7 @@ class GeneratedFunction:
         with self._lock:
             buf, ev, outs = self._mapped(N, tuple(shared))
             for i, c in enumerate(cols):
-                buf.set_arg(i, memoryview(c))
+                bind(buf.set_arg, i, c)
             ev()
             res = [o.copy() for o in outs]
         res = [r[:, 0] if sc else r if s[1] == 1 else r.transpose(0, 2, 1)
@@ -349,7 +352,7 @@ class GeneratedFunction:
             outs = []
             for i, (r, c) in enumerate(self.out_shapes):
                 o = np.zeros((N, r) if c == 1 else (N, c, r))  # column-major (r, c*N) as sample-major
-                buf.set_res(i, memoryview(o))
+                bind(buf.set_res, i, o)
                 outs.append(o)
             self._maps[key] = (buf, ev, outs)
         return self._maps[key]
@@ -392,8 +395,9 @@ def _read_manifest(folder: Path) -> dict:
 
 def _verify(folder: Path, man: dict, check_stale: bool) -> None:
     have = man["versions"]["casadi"]
-    if have != ca.__version__:
-        raise GeneratedModelError(f"{folder.name}: generated with CasADi {have}, but CasADi {ca.__version__} "
+    installed = ca.__version__  # type: ignore[attr-defined]  # (missing from CasADi's stubs)
+    if have != installed:
+        raise GeneratedModelError(f"{folder.name}: generated with CasADi {have}, but CasADi {installed} "
                                   f"is installed; {REGENERATE} (or install casadi=={have})")
     for fname, sha in man.get("files", {}).items():
         f = folder / fname

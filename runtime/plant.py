@@ -18,11 +18,13 @@ Generic: nothing here knows a particular model.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Literal, Sequence
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime.casadi_tools import compile_c, function_dims, mapaccum_nested, symbol_type
 from runtime.model import GeneratedModel, ParamsLike
@@ -38,10 +40,12 @@ __all__ = [
 ]
 
 Backend = Literal["c", "sx"]
+# The plant's expressions: casadi SX, MX or DM, or numpy arrays (CasADi's stubs type them apart)
+Symbolic = Any
 
 
 # =========================================================================== integration
-def rk4(rate: Callable, x, h, steps: int = 1, *, t=None):
+def rk4(rate: Callable, x: Symbolic, h: Symbolic, steps: int = 1, *, t: Symbolic = None) -> Symbolic:
     """``steps`` classical RK4 steps of size ``h`` of ``dx/dt = rate(x)``.
 
     Parameters
@@ -124,7 +128,7 @@ def discrete_step(f: ca.Function, Ts: float, substeps: int = 1, *, method: str =
 
 
 # =========================================================================== constrained model
-def full_speeds(A, nu, independent: Sequence[int], dependent: Sequence[int]):
+def full_speeds(A: Symbolic, nu: Symbolic, independent: Sequence[int], dependent: Sequence[int]) -> Symbolic:
     """All speeds ``qd`` from the independent ones ``nu``: ``A qd = 0`` solved for the rest.
 
     ``A`` is the constraint matrix evaluated at the configuration (CasADi SX/MX, or a numpy
@@ -138,18 +142,18 @@ def full_speeds(A, nu, independent: Sequence[int], dependent: Sequence[int]):
         if dep:
             qd[dep] = -np.linalg.solve(A[:, dep], A[:, ind] @ nu)
         return qd
-    qd = [None] * (len(ind) + len(dep))
+    parts: list = [None] * (len(ind) + len(dep))
     for j, i in enumerate(ind):
-        qd[i] = nu[j]
+        parts[i] = nu[j]
     if dep:
         w = -ca.solve(A[:, dep], A[:, ind] @ nu)
         for j, i in enumerate(dep):
-            qd[i] = w[j]
-    return ca.vertcat(*qd)
+            parts[i] = w[j]
+    return ca.vertcat(*parts)
 
 
-def reduced_rates(forward_dynamics, constraint_matrix, z, u, p, independent: Sequence[int],
-                  dependent: Sequence[int]):
+def reduced_rates(forward_dynamics: Callable, constraint_matrix: Callable | None, z: Symbolic, u: Symbolic,
+                  p: Symbolic, independent: Sequence[int], dependent: Sequence[int]) -> tuple:
     """``(z_dot, qd)`` of the reduced state ``z = [q; nu]``: ``z_dot = [qd; qdd[independent]]``.
 
     ``forward_dynamics(q, qd, u, p)`` and ``constraint_matrix(q, p)`` (``None`` without
@@ -257,7 +261,7 @@ class ConstrainedPlant:
         """Size of the integrated state ``[q; nu]``."""
         return self.n_q + self.n_nu
 
-    def speeds(self, q, nu, p):
+    def speeds(self, q: Symbolic, nu: Symbolic, p: Symbolic) -> Symbolic:
         """All speeds ``qd`` from the independent ones: ``A(q) qd = 0`` solved for the rest."""
         A = self._A(q, p) if self._A is not None else None
         return full_speeds(A, nu, self.independent, self.dependent)
@@ -274,7 +278,7 @@ class ConstrainedPlant:
             self._speeds_f = ca.Function("speeds", [q, nu, p], [self.speeds(q, nu, p)])
         return self._speeds_f
 
-    def rhs(self, z, u, p):
+    def rhs(self, z: Symbolic, u: Symbolic, p: Symbolic) -> Symbolic:
         """``dz/dt = [qd; nu_dot]`` from the constrained accelerations (symbolic ``z``)."""
         return reduced_rates(self._fd, self._A, z, u, p, self.independent, self.dependent)[0]
 
@@ -283,12 +287,12 @@ class ConstrainedPlant:
         A = self.model.constraint_matrix if self._A is not None else None
         return reduced_rates(self.model.forward_dynamics, A, z, u, p, self.independent, self.dependent)[0]
 
-    def rk4(self, z, u, p, h, n: int):
+    def rk4(self, z: Symbolic, u: Symbolic, p: Symbolic, h: float, n: int) -> Symbolic:
         """``n`` RK4 steps of size ``h`` with the input held (symbolic or numeric ``z``)."""
         rate = self.rhs_numeric if isinstance(z, np.ndarray) else self.rhs
         return rk4(lambda zz: rate(zz, u, p), z, h, n)
 
-    def residual(self, z, p):
+    def residual(self, z: Symbolic, p: Symbolic) -> Symbolic:
         """``max |A(q) qd|`` at the state (exactly 0 without constraints)."""
         if self._A is None:
             return ca.SX(0)
@@ -309,7 +313,7 @@ class ConstrainedPlant:
         return ca.Function("plant_step", [z, u, p], [zn, self._monitor(zn, p)],
                            ["z", "u", "p"], ["z_next", "monitor"])
 
-    def rollout(self, z0, inputs, p: ParamsLike = None, *, Ts: float, substeps: int = 4,
+    def rollout(self, z0: ArrayLike, inputs: ArrayLike, p: ParamsLike = None, *, Ts: float, substeps: int = 4,
                 backend: Backend = "sx", cache: Path | str | None = None) -> dict:
         """Open-loop trajectory under inputs held over each period.
 

@@ -9,6 +9,7 @@ checks shapes, finiteness or definiteness by hand.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +29,7 @@ SYMMETRY_RTOL = 1e-10  # relative asymmetry accepted (rounding of a computed cov
 DEFINITE_RTOL = 1e-12  # eigenvalue floor of a PSD check, relative to the largest one
 
 
-def as_matrix(name: str, value: object, *, rows: int | None = None, cols: int | None = None,
+def as_matrix(name: str, value: Any, *, rows: int | None = None, cols: int | None = None,
               square: bool = False, symmetric: bool = False, psd: bool = False,
               pd: bool = False) -> np.ndarray:
     """``value`` as a finite 2-D float array, or ``ValueError`` naming it.
@@ -97,7 +98,7 @@ def _definite(name: str, a: np.ndarray, strict: bool) -> None:
         raise ValueError(f"{name} must be positive semi-definite (min eigenvalue {eig[0]:.3g})")
 
 
-def as_vector(name: str, value: object, size: int, *, column: bool = False) -> np.ndarray:
+def as_vector(name: str, value: Any, size: int, *, column: bool = False) -> np.ndarray:
     """``value`` as a finite 1-D float array of ``size`` entries, or ``ValueError`` naming it.
 
     ``column=True`` also accepts an ``(size, 1)`` column (returned flat).
@@ -110,7 +111,7 @@ def as_vector(name: str, value: object, size: int, *, column: bool = False) -> n
     return v.reshape(size)
 
 
-def as_samples(name: str, value: object, cols: int) -> np.ndarray:
+def as_samples(name: str, value: Any, cols: int) -> np.ndarray:
     """``value`` as finite ``(K, cols)`` samples with ``K >= 1``, or ``ValueError`` naming it."""
     m = np.asarray(value, dtype=float)
     if m.ndim != 2 or m.shape[1] != cols or m.shape[0] < 1:
@@ -120,7 +121,7 @@ def as_samples(name: str, value: object, cols: int) -> np.ndarray:
     return m
 
 
-def as_gain(name: str, value: object, size: int) -> np.ndarray:
+def as_gain(name: str, value: Any, size: int) -> np.ndarray:
     """A scalar (broadcast) or ``(size,)`` finite vector, e.g. a diagonal gain."""
     v = np.asarray(value, dtype=float)
     if v.ndim == 0:
@@ -132,7 +133,7 @@ def as_gain(name: str, value: object, size: int) -> np.ndarray:
     return v.reshape(size)
 
 
-def as_bound(name: str, value: object, size: int, fill: float) -> np.ndarray:
+def as_bound(name: str, value: Any, size: int, fill: float) -> np.ndarray:
     """A bound vector of ``size`` entries (``None``: all ``fill``; a scalar broadcasts); ``+-inf``
     means no bound, NaN is rejected."""
     if value is None:
@@ -147,7 +148,7 @@ def as_bound(name: str, value: object, size: int, fill: float) -> np.ndarray:
     return arr
 
 
-def finite(name: str, value: object) -> float:
+def finite(name: str, value: Any) -> float:
     """``value`` as a finite float."""
     v = float(value)
     if not math.isfinite(v):
@@ -155,7 +156,7 @@ def finite(name: str, value: object) -> float:
     return v
 
 
-def finite_array(name: str, value: object) -> np.ndarray:
+def finite_array(name: str, value: Any) -> np.ndarray:
     """``value`` as a float array without NaN or Inf (any shape)."""
     a = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(a)):
@@ -163,7 +164,7 @@ def finite_array(name: str, value: object) -> np.ndarray:
     return a
 
 
-def positive(name: str, value: object) -> float:
+def positive(name: str, value: Any) -> float:
     """``value`` as a finite float ``> 0``."""
     v = float(value)
     if not (math.isfinite(v) and v > 0.0):
@@ -171,7 +172,7 @@ def positive(name: str, value: object) -> float:
     return v
 
 
-def period(Ts: object, substeps: object = 1, name: str = "Ts") -> float:
+def period(Ts: Any, substeps: Any = 1, name: str = "Ts") -> float:
     """A sample period ``Ts`` (finite, ``> 0``) and an integer number of substeps ``>= 1``."""
     if isinstance(Ts, bool) or not isinstance(Ts, (int, float, np.floating, np.integer)):
         raise ValueError(f"{name} must be a finite number > 0, got {Ts!r}")

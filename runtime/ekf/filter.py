@@ -4,8 +4,8 @@ filter consistency checks (NEES, chi-square bounds)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import casadi as ca
 import numpy as np

@@ -100,19 +100,35 @@ equilibration), :mod:`.controller` (:class:`LTVMPC`), :mod:`.runner`
 
 from __future__ import annotations
 
-from runtime.closed_loop import ClosedLoopRun
-
-from .controller import (_ACCEPT, _INACCURATE, LTVMPC, STATUS_NONFINITE_MODEL, MPCStats,
-                         StageData, status_name)
 from runtime.casadi_tools import function_dims as _function_dims
-from runtime.validation import as_bound as _as_bound
 from runtime.casadi_tools import symbol_type as _symbol_type
+from runtime.closed_loop import ClosedLoopRun
+from runtime.validation import as_bound as _as_bound
 
-from .discretization import (_EXPM_HEADROOM, _EXPM_MIN_NORM, _EXPM_TOL, _compiled_map,
-                             _constraint_dims, _expm_plan, _zoh_blocks, rk4_step)
-from .layout import (_blocks, _constraint_pattern, _cost_pattern, _csc_from_entries,
-                     _dense_blocks, _entry_weights, _Layout, _limit_scaling, _pattern, _ruiz,
-                     _shift_maps)
+from .controller import _ACCEPT, _INACCURATE, LTVMPC, STATUS_NONFINITE_MODEL, MPCStats, StageData, status_name
+from .discretization import (
+                         _EXPM_HEADROOM,
+                         _EXPM_MIN_NORM,
+                         _EXPM_TOL,
+                         _compiled_map,
+                         _constraint_dims,
+                         _expm_plan,
+                         _zoh_blocks,
+                         rk4_step,
+)
+from .layout import (
+                         _blocks,
+                         _constraint_pattern,
+                         _cost_pattern,
+                         _csc_from_entries,
+                         _dense_blocks,
+                         _entry_weights,
+                         _Layout,
+                         _limit_scaling,
+                         _pattern,
+                         _ruiz,
+                         _shift_maps,
+)
 from .runner import _padded, run_closed_loop
 from .settings import MPCSettings
 

@@ -6,22 +6,39 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
 import osqp
 import scipy.linalg
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from runtime.casadi_tools import bind_buffers
 from runtime.casadi_tools import function_dims as _function_dims
 from runtime.casadi_tools import symbol_type as _symbol_type
 from runtime.validation import as_bound, as_matrix
 
-from .discretization import (_EXPM_HEADROOM, _EXPM_MIN_NORM, _compiled_map, _constraint_dims,
-                             _expm_plan, _zoh_blocks, rk4_step)
-from .layout import (_Layout, _constraint_pattern, _cost_pattern, _dense_blocks, _entry_weights,
-                     _pattern, _ruiz, _shift_maps)
+from .discretization import (
+    _EXPM_HEADROOM,
+    _EXPM_MIN_NORM,
+    _compiled_map,
+    _constraint_dims,
+    _expm_plan,
+    _zoh_blocks,
+    rk4_step,
+)
+from .layout import (
+    _constraint_pattern,
+    _cost_pattern,
+    _dense_blocks,
+    _entry_weights,
+    _Layout,
+    _pattern,
+    _ruiz,
+    _shift_maps,
+)
 from .settings import MPCSettings
 
 __all__ = ["MPCStats", "StageData", "LTVMPC", "status_name", "STATUS_NONFINITE_MODEL"]
@@ -139,7 +156,8 @@ class LTVMPC:
     """
 
     def __init__(self, dynamics: ca.Function, settings: MPCSettings,
-                 constraint: ca.Function | None = None, g_min=None, g_max=None) -> None:
+                 constraint: ca.Function | None = None, g_min: ArrayLike | None = None,
+                 g_max: ArrayLike | None = None) -> None:
         self.settings = s = settings
         nx, nu = _function_dims(dynamics)
         if (nx, nu) != (s.nx, s.nu):
@@ -164,7 +182,7 @@ class LTVMPC:
         self.expm_order: int | None = None
         self.expm_squarings: int | None = None
         self._expm_guard = np.inf
-        self._prob: osqp.OSQP | None = None
+        self._prob: Any = None  # osqp.OSQP after setup (osqp ships no type information)
         self._alloc_buffers()
         self.last_status = 0
         self.last_iterations = 0
@@ -197,7 +215,7 @@ class LTVMPC:
         self._plan_age = 0
         self._dual_valid = False
 
-    def setup(self, x0, x_ref, u_ref=None) -> None:
+    def setup(self, x0: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike | None = None) -> None:
         """Compile the linearization and build/factorize the OSQP problem once.
 
         Called by the first :meth:`step`; arguments as there. Linearizes at
@@ -298,6 +316,8 @@ class LTVMPC:
             sym = _symbol_type(self.constraint)
         xb, ub = sym.sym("xb", L.nx), sym.sym("ub", L.nu)
         if s.discretization == "zoh":
+            if self.expm_order is None or self.expm_squarings is None:
+                raise RuntimeError("LTVMPC: the exponential's order and squarings are chosen at setup")
             f0 = self.dynamics(xb, ub)
             A, Bd, cd, norm = _zoh_blocks(ca.jacobian(f0, xb), ca.jacobian(f0, ub), f0,
                                           s.Ts, self.expm_order, self.expm_squarings)
@@ -310,7 +330,7 @@ class LTVMPC:
             c = xn - ca.mtimes(A, xb) - ca.mtimes(Bd, ub)
         blocks = [A, Bd]
         outs = [c, norm]
-        if L.ng:
+        if L.ng and self.constraint is not None:  # ng > 0 only with a constraint function
             g0 = self.constraint(xb, ub)
             Gx, Gu = ca.jacobian(g0, xb), ca.jacobian(g0, ub)
             blocks += [Gx, Gu]
@@ -346,6 +366,8 @@ class LTVMPC:
         self._u[xb] = np.tile(s.x_max[L.x_idx], L.N)
         self._gmin_tiled = np.tile(self.g_min, L.N)
         self._gmax_tiled = np.tile(self.g_max, L.N)
+        if self.P_terminal is None:
+            raise RuntimeError("LTVMPC: the terminal weight is set at setup, before the bounds")
         Q2, R2 = -2.0 * self.settings.Q, -2.0 * self.settings.R
         self._Qm2, self._Rm2, self._Pm2 = Q2, R2, -2.0 * self.P_terminal
 
@@ -411,7 +433,7 @@ class LTVMPC:
             self._U[:] = self._uref
         self._X[0] = x0
 
-    def step(self, x, x_ref, u_ref=None) -> np.ndarray:
+    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike | None = None) -> np.ndarray:
         """One MPC step: linearize, update the QP in place, solve, return ``u_0``.
 
         Parameters
@@ -519,7 +541,7 @@ class LTVMPC:
 
     # ------------------------------------------------------------------ inspection
 
-    def linearize(self, x_bar, u_bar) -> StageData:
+    def linearize(self, x_bar: ArrayLike, u_bar: ArrayLike) -> StageData:
         """Stage models at the given points, through the compiled step function.
 
         Parameters
@@ -573,7 +595,7 @@ class LTVMPC:
         """Last accepted plan ``(X (N+1, nx), U (N, nu))`` shifted to now (copies)."""
         return self._X.copy(), self._U.copy()
 
-    def set_terminal_weight(self, P) -> None:
+    def set_terminal_weight(self, P: ArrayLike) -> None:
         """Replace the terminal weight (updates ``Px`` in place; refactorizes)."""
         if self._prob is None:
             raise RuntimeError("LTVMPC.set_terminal_weight: call setup() or step() first")

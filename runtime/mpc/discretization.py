@@ -66,6 +66,8 @@ def _expm_plan(norm: float, order: int | None, squarings: int | None) -> tuple[i
             key = (err > _EXPM_TOL, p + 2 * s if err <= _EXPM_TOL else err)
             if best_key is None or key < best_key:
                 best, best_key = (p, s), key
+    if best is None:
+        raise ValueError("_expm_plan: no order and number of squarings to choose from")
     return best
 
 
@@ -77,7 +79,7 @@ def _compiled_map(stage: ca.Function, N: int, jit: bool) -> ca.Function:
         return mapped
     X = ca.MX.sym("X", stage.size_in(0)[0], N)
     U = ca.MX.sym("U", stage.size_in(1)[0], N)
-    return make_function("mpc_horizon", [X, U], mapped(X, U), jit=True, dense=False)
+    return make_function("mpc_horizon", [X, U], mapped.call([X, U]), jit=True, dense=False)
 
 
 def _zoh_blocks(Ac, Bc, f0, Ts: float, order: int, squarings: int):

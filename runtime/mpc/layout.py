@@ -156,7 +156,8 @@ def _cost_pattern(L: _Layout, Q: np.ndarray, R: np.ndarray, P: np.ndarray):
     cols = [(k * nx + qj).ravel(), N * nx + pj, (L.ucol + k * nu + rj).ravel()]
     vals = [np.tile(2 * Q[qi, qj], N), 2 * P[pi, pj], np.tile(2 * R[ri, rj], N)]
     tags = [np.full(N * qi.size, -1), np.arange(pi.size), np.full(N * ri.size, -1)]
-    mat, pos = _csc_from_entries(*(np.concatenate(a) for a in (rows, cols, vals, tags)), (L.n, L.n))
+    r, c, v, t = (np.concatenate(a) for a in (rows, cols, vals, tags))
+    mat, pos = _csc_from_entries(r, c, v, t, (L.n, L.n))
     return mat, pos, (pi, pj)
 
 

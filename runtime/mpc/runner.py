@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime.closed_loop import ClosedLoopRun
 
@@ -30,8 +31,8 @@ def _padded(ref, rows: int, width: int, name: str) -> np.ndarray:
     return np.vstack([arr, np.repeat(arr[-1:], rows - arr.shape[0], axis=0)])
 
 
-def run_closed_loop(mpc: LTVMPC, plant: Callable | ca.Function, x0, n_steps: int,
-                    x_ref, u_ref=None) -> ClosedLoopRun:
+def run_closed_loop(mpc: LTVMPC, plant: Callable | ca.Function, x0: ArrayLike, n_steps: int,
+                    x_ref: ArrayLike, u_ref: ArrayLike | None = None) -> ClosedLoopRun:
     """Run ``n_steps`` MPC steps against a plant step function.
 
     Parameters

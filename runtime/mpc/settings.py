@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -85,10 +85,11 @@ class MPCSettings:
     R: np.ndarray
     P: np.ndarray | None = None
     terminal_point: tuple[np.ndarray, np.ndarray] | None = None
-    u_min: np.ndarray | float | None = None
-    u_max: np.ndarray | float | None = None
-    x_min: np.ndarray | float | None = None
-    x_max: np.ndarray | float | None = None
+    # bounds: a scalar, an array or None when given; (nu,) / (nx,) float arrays after construction
+    u_min: Any = None
+    u_max: Any = None
+    x_min: Any = None
+    x_max: Any = None
     discretization: Literal["zoh", "rk4", "discrete"] = "zoh"
     rk4_substeps: int = 1
     expm_order: int | None = None

@@ -43,9 +43,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -181,7 +182,7 @@ def zero_jerk_psd_for_lag(Ts: float, sigma: float, freq_hz: float | None = None,
     phase_deg = ZJ_PHASE_DEG if phase_deg is None else phase_deg
 
     def gap(log_q: float) -> float:
-        h = E.ZeroJerkFilter(Ts, math.exp(log_q), sigma).frequency_response([w])[0, 1, 0]
+        h = E.ZeroJerkFilter(Ts, math.exp(log_q), sigma).frequency_response(np.array([w]))[0, 1, 0]
         return math.degrees(-np.angle(h / (1j * w))) - phase_deg
 
     return math.exp(scipy.optimize.brentq(gap, math.log(1e-8), math.log(1e8), xtol=1e-10))
@@ -218,6 +219,8 @@ class _Feedback:
             self.zj = E.ZeroJerkFilter(T, q, sensing.vicon_sigma, n_axes=3)
             self.zj.reset(self.z0)
         if kind == "ekf":
+            if ekf is None:
+                raise ValueError("feedback kind 'ekf' needs an EKF")
             P0 = np.diag(np.square([1e-3, 1e-3, 2e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 2e-3]))
             xh0 = x0 + rng.multivariate_normal(np.zeros(9), P0)
             self.tekf = E.TimestampedEKF(ekf, 0.0, xh0, P0, np.zeros(6), horizon=sensing.latency + 0.2)
@@ -398,11 +401,12 @@ def _nees_stats(runs: list[ClosedLoopRun]) -> dict[str, float]:
             "psi_rms_mrad": float(1e3 * np.sqrt(np.mean(err[:, 2] ** 2)))}
 
 
-def _zero_jerk_table(sensing: Sensing) -> tuple[dict[str, dict[str, float]], str]:
+def _zero_jerk_table(sensing: Sensing) -> tuple[dict[str, dict[str, dict[str, float]]], str]:
     """Zero-jerk filter on 120 Hz VICON: tuned to Table II's position std, to its rate std,
     and for the loop (lag criterion)."""
     T = VICON_EVERY / GRID
-    out, rows = {}, []
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    rows: list[str] = []
     for axis, sig, tgt, tgt_rate in (("xy", sensing.vicon_sigma[0], TABLE_II[0], TABLE_II_RATE[0]),
                                      ("psi", sensing.vicon_sigma[2], TABLE_II[2], TABLE_II_RATE[2])):
         tunings = {"pos_matched": E.zero_jerk_psd(T, sig, tgt, 0), "rate_matched": E.zero_jerk_psd(T, sig, tgt_rate, 1),
@@ -411,7 +415,7 @@ def _zero_jerk_table(sensing: Sensing) -> tuple[dict[str, dict[str, float]], str
         for name, q in tunings.items():
             zj = E.ZeroJerkFilter(T, q, sig)
             w = 2.0 * math.pi * ZJ_FREQ_HZ
-            lag = math.degrees(-np.angle(zj.frequency_response([w])[0, 1, 0] / (1j * w)))
+            lag = math.degrees(-np.angle(zj.frequency_response(np.array([w]))[0, 1, 0] / (1j * w)))
             std = zj.std[:, 0]
             out[axis][name] = {"q": q, "pos_std": float(std[0]), "rate_std": float(std[1]), "lag_deg": lag}
             rows.append(f"| {axis} | {name} | {sig:g} | {q:.3g} | {std[0]:.3g} ({tgt:.3g}) | {std[1]:.3g} "

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from runtime import trajectories as tr
+from runtime.closed_loop import Backend, Results, Run
 from runtime.control import ziegler_nichols
-from runtime.closed_loop import Run
 
 from .robustness import (
     Combination,
@@ -188,9 +189,9 @@ class _Builder:
                               "(Table II noise, nominal inertia): the latency models with the Table III "
                               "latency gains (5, 4.5), and the zero-latency gains with and without latency.",
                               ncols=2, width=5.2, height=3.6)
-        t = res.trace["t"]
+        t = _trace(res)["t"]
         for i, lab in enumerate(labels):
-            e = res.trace["e"][i]
+            e = _trace(res)["e"][i]
             ax[0].semilogy(t, np.maximum(1e3 * np.hypot(e[:, 0], e[:, 1]), 1e-4), lw=0.8, label=lab)
             ax[1].semilogy(t, np.maximum(1e3 * np.abs(e[:, 2]), 1e-4), lw=0.8, label=lab)
         ax[0].set(xlabel="t [s]", ylabel="position error [mm]")
@@ -243,7 +244,8 @@ class _Builder:
         horizon = max(tr.circle(radius, k, Ts=1.0, limits=LIMITS).info["t_end"] for k in kwcs)
         trajs = [st.circle(radius, k, T, horizon) for k in kwcs]
         pid = st.gains_pid()
-        laws = {"pd": dict(Kp=st.value("pd_hardware.Kp"), Kd=st.value("pd_hardware.Kd")), "pid": pid}
+        laws: dict[str, dict[str, Any]] = {"pd": {"Kp": st.value("pd_hardware.Kp"), "Kd": st.value("pd_hardware.Kd")},
+                                           "pid": pid}
         variants = {"no_latency": 0, "latency_0_24": 12}
         runs, refs, keys = [], [], []
         for law, g in laws.items():
@@ -304,6 +306,8 @@ class _Builder:
 
     def _experiment_figure(self, name: str, laws: Sequence[str], caption: str) -> None:
         ex = self._pd
+        if ex is None:
+            raise RuntimeError("the PD/PID experiments must run before their figures")
         fig, ax = self.figure(name, caption, ncols=2, nrows=2, width=4.6, height=3.2)
         spec = (("pos", "position [mm]"), ("vel", "velocity [mm/s]"), ("ori", "orientation [mrad]"),
                 ("angvel", "angular velocity [mrad/s]"))
@@ -341,8 +345,8 @@ class _Builder:
                     runs = [Run(Kp=g, Kd=0.0, drive=drive, latency_steps=L) for g in gains]
                     res = st.simulate(traj, runs, T, trace=True, workspace=TUNING_WORKSPACE)
                     # a run on the voltage limit at rest is in a limit cycle: unstable
-                    return [math.inf if d or res.trace["saturated"][i, rest].any()
-                            else growth_rate(res.trace["t"][rest], res.trace["e"][i, rest, comp])
+                    return [math.inf if d or _trace(res)["saturated"][i, rest].any()
+                            else growth_rate(_trace(res)["t"][rest], _trace(res)["e"][i, rest, comp])
                             for i, d in enumerate(res.diverged)]
                 K_U, g0, r0 = ultimate_gain(rates, 5.0, 2000.0, n=12 if self.quick else 24,
                                             rounds=2 if self.quick else 3)
@@ -350,9 +354,9 @@ class _Builder:
                 if K_U is not None:
                     res = st.simulate(traj, [Run(Kp=K_U, Kd=0.0, drive=drive, latency_steps=L)], T, trace=True,
                                       workspace=TUNING_WORKSPACE)
-                    t = res.trace["t"]
+                    t = _trace(res)["t"]
                     w = t > t_end + 0.5
-                    P_U = oscillation_period(t[w], res.trace["e"][0, w, comp])
+                    P_U = oscillation_period(t[w], _trace(res)["e"][0, w, comp])
                 found[(axis, var)] = (K_U, P_U)
                 grids[(axis, var)] = (g0, np.asarray(r0))
         self._tuning_entries(found)
@@ -378,9 +382,9 @@ class _Builder:
         lines = ["| motion | variant | K_U [1/s^2] | P_U [s] | K_P | K_I | K_D | 2 pi / sqrt(K_U) [s] |",
                  "|---|---|---|---|---|---|---|---|"]
         for (axis, var), (K, P) in found.items():
-            g = zn[(axis, var)]
+            gz = zn[(axis, var)]
             lines.append(f"| {axis} | {var} | {'-' if K is None else f'{K:.4g}'} | {P:.3g} | "
-                         + (" | ".join(f"{x:.3g}" for x in g) if g else "- | - | -")
+                         + (" | ".join(f"{x:.3g}" for x in gz) if gz else "- | - | -")
                          + f" | {'-' if K is None else f'{2 * np.pi / np.sqrt(K):.3g}'} |")
         self.rep.add_section("Ziegler-Nichols in simulation (Table IV)", (
             "K_D = K_I = 0, K_P raised until the error oscillation after the motion (2 m line, 2 pi spin, KWC 1, "
@@ -434,8 +438,9 @@ class _Builder:
                                                ("psi", tr.spin, 2 * np.pi, 1, st.value("table1.angular_velocity"))):
             base = make(length, kwc, Ts=1.0, limits=LIMITS)
             grid = st.grid(base.info["t_end"], T)
-            cases = [(0.0, 0.0, "consistent")]
-            for trunc in ("consistent", "naive"):
+            cases: list[tuple[float, float, tr.Truncation]] = [(0.0, 0.0, "consistent")]
+            truncations: tuple[tr.Truncation, ...] = ("consistent", "naive")
+            for trunc in truncations:
                 for A in amps[axis]:
                     for f in freqs:
                         sin = tr.Sinusoid(f, A, truncation=trunc)
@@ -482,12 +487,15 @@ class _Builder:
             ax.set(xlabel="frequency [Hz]", ylabel=f"RMS of max error [{unit}]")
             ax.legend(fontsize=6, ncol=2)
 
-    def _frequency_entries(self, results: dict, freqs) -> None:
-        vals = {}
+    def _frequency_entries(self, results: dict, freqs: Sequence[float]) -> None:
+        vals: dict[str, float | None] = {}
         base = results[("psi", 0.0, 0.0, "consistent")][0]
         for trunc in ("consistent", "naive"):
             pts = [(f, results[("psi", f, 0.02, trunc)][0]) for f in freqs if ("psi", f, 0.02, trunc) in results]
-            vals[trunc] = _knee(*map(np.array, zip(*pts)), base) if pts else None
+            vals[trunc] = None
+            if pts:
+                fs, es = (np.array(v) for v in zip(*pts))
+                vals[trunc] = _knee(fs, es, base)
         self.entry("homer.fig21.A0_02.knee", vals, "consistent",
                    note=f"lowest frequency where the rotational RMS error at A = 0.02 rad exceeds twice the "
                    f"zero-amplitude error; none up to {max(freqs):g} Hz counts as not computed")
@@ -525,6 +533,13 @@ class _Builder:
         for title, md in got.get("tables", {}).items():
             self.rep.add_section(title, md)
         self.timing["ekf"] = got.get("meta", {}).get("seconds")
+
+
+def _trace(res: Results) -> dict[str, np.ndarray]:
+    """The per-step record of a simulation run with ``trace=True``."""
+    if res.trace is None:
+        raise ValueError("the simulation was run without trace=True: no trace to read")
+    return res.trace
 
 
 def _knee(f: np.ndarray, e: np.ndarray, base: float) -> float | None:
@@ -608,8 +623,8 @@ def _experiment_markdown(ex: dict) -> str:
             "prediction to the control time is what makes them usable (EKF part).")
 
 
-def run_report(out: Path, quick: bool = False, only: str | None = None, backend: str = "c",
-               cache: Path | str | None = None) -> "object":
+def run_report(out: Path, quick: bool = False, only: str | None = None, backend: Backend = "c",
+               cache: Path | str | None = None) -> object:
     """Run the HOMER study and write ``out/report.md``, ``report.json`` and the figures.
 
     Parameters

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 import numpy as np
 
 from runtime import trajectories as tr
+from runtime.closed_loop import Backend, ClosedLoop, Results, Run
 from runtime.model import GeneratedModel, load
-from runtime.closed_loop import ClosedLoop, Results, Run
 
 THESIS_FILE = Path(__file__).resolve().parent / "thesis.json"
 PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf")
@@ -89,7 +90,7 @@ class HomerStudy:
         Folder of compiled functions.
     """
 
-    backend: str = "c"
+    backend: Backend = "c"
     cache: Path | str | None = None
     model: GeneratedModel = field(init=False)
     loop: ClosedLoop = field(init=False)
@@ -117,7 +118,7 @@ class HomerStudy:
         """(K_P, K_D) of Table III for the latency (0 or 0.24 s)."""
         return table3_gains(latency)
 
-    def gains_pid(self) -> dict[str, np.ndarray]:
+    def gains_pid(self) -> dict[str, Any]:
         """Table IV PID gains as [xy, xy, psi] vectors."""
         v = self.value
         return {g: np.array([v(f"table4.xy.{g}"), v(f"table4.xy.{g}"), v(f"table4.psi.{g}")])

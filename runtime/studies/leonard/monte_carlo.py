@@ -30,7 +30,7 @@ class MonteCarlo:
     """Closed-loop Monte Carlo of the **nonlinear** generated model (Fig. 4.25).
 
     Plant: ``forward_dynamics_motor`` (the constrained KKT accelerations with the motor
-    model) plus the kinematics in the forward-speed chart of :mod:`.plant`, integrated with
+    model) plus the kinematics in the forward-speed chart of :mod:`runtime.studies.leonard.plant`, integrated with
     RK4 substeps under a zero-order-held voltage. The deviation state
     ``[v - V, phidot, x, y - V t, phi]`` is integrated directly (the dynamics do not depend on
     y); ``v`` is the linear model's ``ydot`` at ``phi = 0``. A run that spins out stays finite

@@ -12,18 +12,21 @@ spins out stays finite. ``v`` obeys ``vdot = xdd sin phi + ydd cos phi - L_A phi
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 
 __all__ = ["speeds_of_C", "forward_speed_rates"]
 
 
-def speeds_of_C(v, phid, phi, LA):
+def speeds_of_C(v: Any, phid: Any, phi: Any, LA: Any) -> tuple[Any, Any, Any]:
     """``(xdot, ydot, phidot)`` of C from the forward speed and the turn rate (eq. 21)."""
     s, c = ca.sin(phi), ca.cos(phi)
     return v * s - LA * phid * c, v * c + LA * phid * s, phid
 
 
-def forward_speed_rates(forward_dynamics: ca.Function, q, v, phid, u, p, LA):
+def forward_speed_rates(forward_dynamics: ca.Function, q: Any, v: Any, phid: Any, u: Any, p: Any,
+                        LA: Any) -> tuple[Any, Any, Any]:
     """``(vdot, phiddot, qd)``: rates of the forward-speed state at the pose ``q = [x, y, phi]``.
 
     ``forward_dynamics`` is the generated ``forward_dynamics_motor`` (SX), ``p`` its parameter

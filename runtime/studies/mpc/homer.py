@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 
 from runtime import trajectories as tr
 from runtime.closed_loop import ClosedLoopRun
-from runtime.model import GeneratedModel
+from runtime.model import GeneratedModel, ParamsLike
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
 from runtime.plant import ConstrainedPlant, rk4
 from runtime.studies.homer.setup import LIMITS
@@ -58,7 +59,7 @@ class HomerFunctions:
     V_max: float
 
 
-def homer_functions(model: GeneratedModel, p=None, Ts: float = HOMER_TS,
+def homer_functions(model: GeneratedModel, p: ParamsLike = None, Ts: float = HOMER_TS,
                     substeps: int = HOMER_SUBSTEPS) -> HomerFunctions:
     """The reduced MPC model, voltage constraint and full plant of HOMER (module docstring)."""
     pv = model.param_vector(p)
@@ -81,7 +82,7 @@ def homer_functions(model: GeneratedModel, p=None, Ts: float = HOMER_TS,
 
 
 def homer_reference(model: GeneratedModel, traj: tr.Trajectory, hf: HomerFunctions,
-                    theta0=(0.0, 0.0, 0.0), extra: int = 0) -> Reference:
+                    theta0: Sequence[float] = (0.0, 0.0, 0.0), extra: int = 0) -> Reference:
     """State and feed-forward reference along a pose trajectory.
 
     The caster angles are integrated along the reference (RK4 per period, midpoints from
@@ -113,7 +114,7 @@ def homer_reference(model: GeneratedModel, traj: tr.Trajectory, hf: HomerFunctio
     for k in range(T - 1):  # RK4 of the caster angles driven by the reference
         at = {0.0: (full.q1[k], full.q1d[k]), Ts / 2: (half.q1[k], half.q1d[k]),
               Ts: (full.q1[k + 1], full.q1d[k + 1])}  # the reference at the RK4 nodes
-        theta[k + 1] = rk4(lambda s, th: th_rate(at[s][0], th, at[s][1]), theta[k], Ts, t=0.0)
+        theta[k + 1] = rk4(lambda s, th, at=at: th_rate(at[s][0], th, at[s][1]), theta[k], Ts, t=0.0)
     X = np.column_stack([full.q1, theta, full.q1d])
     qd = np.asarray(qdf.map(T)(X.T)).T
     z3 = np.zeros((T, 3))
@@ -124,7 +125,7 @@ def homer_reference(model: GeneratedModel, traj: tr.Trajectory, hf: HomerFunctio
 
 
 def homer_mpc(hf: HomerFunctions, horizon: int = 25, Ts: float = HOMER_TS, jit: bool = True,
-              **settings) -> LTVMPC:
+              **settings: Any) -> LTVMPC:
     """LTV-MPC on the reduced HOMER model with ``|motor_voltage| <= V_max`` on every stage.
 
     Extra keyword arguments go to :class:`runtime.mpc.MPCSettings` (e.g. ``x_min``/``x_max``

@@ -10,9 +10,9 @@ import casadi as ca
 import numpy as np
 
 from runtime import lti
-from runtime.control import dlqr, lqg_covariance
 from runtime.closed_loop import ClosedLoopRun
-from runtime.model import GeneratedModel
+from runtime.control import dlqr, lqg_covariance
+from runtime.model import GeneratedModel, ParamsLike
 from runtime.mpc import LTVMPC, MPCSettings, rk4_step, status_name
 from runtime.studies.leonard import SIGMA_THETA, Case, Leonard, MonteCarlo
 from runtime.studies.leonard.plant import forward_speed_rates
@@ -34,7 +34,7 @@ def _leonard_params(model: GeneratedModel, p) -> np.ndarray:
     return model.param_vector(p)
 
 
-def leonard_dynamics(model: GeneratedModel, p=None) -> ca.Function:
+def leonard_dynamics(model: GeneratedModel, p: ParamsLike = None) -> ca.Function:
     """``f(z, u) -> zdot`` on ``z = [v, phid, x, y, phi]``, voltages ``u = [u_R, u_L]``.
 
     Parameters
@@ -57,14 +57,15 @@ def leonard_dynamics(model: GeneratedModel, p=None) -> ca.Function:
     return ca.Function("leonard_z", [z, u], [ca.vertcat(vd, phidd, qd)], ["z", "u"], ["zdot"])
 
 
-def leonard_linear(model: GeneratedModel, Ts: float = LEONARD_TS, p=None):
+def leonard_linear(model: GeneratedModel, Ts: float = LEONARD_TS,
+                   p: ParamsLike = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Generated linear motor model about the straight line and its ZOH: ``F, G, Phi, Gamma``."""
     F, G = model.linear_model_motor(p=p)
     Phi, Gamma = lti.c2d(F, G, Ts)
     return F, G, Phi, Gamma
 
 
-def leonard_nominal_voltage(model: GeneratedModel, p=None) -> np.ndarray:
+def leonard_nominal_voltage(model: GeneratedModel, p: ParamsLike = None) -> np.ndarray:
     """Equal voltages that hold the nominal speed ``V`` on the straight line (generated)."""
     return model.nominal_input_motor(_leonard_params(model, p))
 
@@ -84,7 +85,7 @@ def _smooth_step(tau: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def leonard_reference(model: GeneratedModel, kind: Literal["line", "lane_change"], n: int,
-                      Ts: float = LEONARD_TS, p=None, offset: float = 3.5,
+                      Ts: float = LEONARD_TS, p: ParamsLike = None, offset: float = 3.5,
                       duration: float = 3.0, start: float = 2.0) -> Reference:
     """Flat reference of the axle point A at the nominal speed ``V`` along north.
 
@@ -154,8 +155,8 @@ def cross_track(z: np.ndarray, ref: Reference) -> np.ndarray:
     return dx * np.cos(r[:, 4]) - dy * np.sin(r[:, 4])
 
 
-def leonard_mpc(model: GeneratedModel, horizon: int = 20, Ts: float = LEONARD_TS, p=None,
-                limit: float = LEONARD_LIMIT, jit: bool = True, **settings) -> LTVMPC:
+def leonard_mpc(model: GeneratedModel, horizon: int = 20, Ts: float = LEONARD_TS, p: ParamsLike = None,
+                limit: float = LEONARD_LIMIT, jit: bool = True, **settings: Any) -> LTVMPC:
     """LTV-MPC on :func:`leonard_dynamics`, ``Q1, Q2``, inputs within ``u0 +- limit``.
 
     Extra keyword arguments go to :class:`runtime.mpc.MPCSettings` (e.g. ``x_min``).
@@ -173,7 +174,7 @@ def _leonard_plant(model: GeneratedModel, Ts: float, p, substeps: int = 10) -> C
 
 def leonard_loop(model: GeneratedModel, ref: Reference, n_steps: int,
                  controller: Literal["mpc", "lqr"] = "mpc", z0: np.ndarray | None = None,
-                 horizon: int = 20, p=None, mpc: LTVMPC | None = None) -> ClosedLoopRun:
+                 horizon: int = 20, p: ParamsLike = None, mpc: LTVMPC | None = None) -> ClosedLoopRun:
     """Noise-free closed loop on the nonlinear generated plant (RK4, 10 substeps).
 
     Parameters
@@ -253,7 +254,7 @@ def _leonard_study(model: GeneratedModel, encoders: bool, Ts: float = LEONARD_TS
                       limit=limit)
 
 
-def leonard_noise_input(model: GeneratedModel, Ts: float = LEONARD_TS, p=None) -> np.ndarray:
+def leonard_noise_input(model: GeneratedModel, Ts: float = LEONARD_TS, p: ParamsLike = None) -> np.ndarray:
     """Process-noise input ``Gd`` (5, 2) at C, scaled by the noise sigmas (eq. 87, printed).
 
     The Leonard study's :meth:`Leonard.gamma_d` (the thesis' jump ``delta_x = Gamma_d w`` at
@@ -266,7 +267,7 @@ def leonard_noise_input(model: GeneratedModel, Ts: float = LEONARD_TS, p=None) -
     return (st.transfer(P) @ st.gamma_d(P, float(Ts)))[0] * SIGMA_THETA
 
 
-def leonard_lqg_design(model: GeneratedModel, Ts: float = LEONARD_TS, p=None,
+def leonard_lqg_design(model: GeneratedModel, Ts: float = LEONARD_TS, p: ParamsLike = None,
                        encoders: bool = True) -> dict:
     """The LQG of the Leonard study (motor model, Kalman predictor form), from the study.
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from runtime.model import GeneratedModel
 from runtime.plant import full_speeds, rk4
 
 
 def _step(model, h: float, substeps: int) -> ca.Function:
-    """(x, u, p) -> (x_next, [|f(q)|, |A qd|, T + V]) over ``substeps`` RK4 steps of size ``h``."""
+    """``(x, u, p) -> (x_next, [|f(q)|, |A qd|, T + V])`` over ``substeps`` RK4 steps of size ``h``."""
     fd = model.function("forward_dynamics").sx
     A = model.function("constraint_matrix").sx
     f = model.function("holonomic_residual").sx
@@ -33,7 +34,7 @@ def _step(model, h: float, substeps: int) -> ca.Function:
     return ca.Function("bicycle_step", [x, u, p], [xn, monitor])
 
 
-def initial_state(model, v: float, lean: float = 0.0, lean_rate: float = 0.5, steer_rate: float = 0.0,
+def initial_state(model: GeneratedModel, v: float, lean: float = 0.0, lean_rate: float = 0.5, steer_rate: float = 0.0,
                   p: dict | None = None) -> np.ndarray:
     """[q; qd] at forward speed ``v`` with a lean and lean-rate perturbation, on the constraint manifold.
 
@@ -64,14 +65,14 @@ def initial_state(model, v: float, lean: float = 0.0, lean_rate: float = 0.5, st
     return np.r_[q, qd]
 
 
-def lean_run(model, v: float, duration: float = 8.0, Ts: float = 0.01, substeps: int = 5,
+def lean_run(model: GeneratedModel, v: float, duration: float = 8.0, Ts: float = 0.01, substeps: int = 5,
              lean: float = 0.0, lean_rate: float = 0.5, steer_rate: float = 0.0, p: dict | None = None) -> dict:
     """Coast (no inputs) from a perturbed upright state at speed ``v``.
 
     Returns
     -------
     dict
-        ``t``, ``q``, ``qd``, ``phi``, ``delta``, ``holonomic`` = |f(q)|, ``nonholonomic`` = |A qd|,
+        ``t``, ``q``, ``qd``, ``phi``, ``delta``, ``holonomic`` = ``|f(q)|``, ``nonholonomic`` = ``|A qd|``,
         ``energy`` = T + V, sampled every ``Ts``.
     """
     x0 = initial_state(model, v, lean, lean_rate, steer_rate, p)
