@@ -1,0 +1,186 @@
+"""The parallel executor: streams by run index, merge checks, portable functions, Dask layouts,
+a killed worker, resume after an interruption, a failing run named."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import sys
+
+import numpy as np
+import pytest
+
+from runtime import parallel as par
+from runtime.parallel import Chunk, ChunkResult, ChunkStore
+
+from . import parallel_tasks as tasks
+
+N = 60
+
+
+def reference_values(n: int = N, root: int = 2024) -> dict:
+    """The walk computed run by run in plain numpy (no chunks, no CasADi)."""
+    peak, final = np.zeros(n), np.zeros(n)
+    for i in range(n):
+        a, x, m = 0.5 + 0.4 * np.sin(i), 0.0, 0.0
+        for w in par.run_rng(root, i).standard_normal(tasks.STEPS):
+            x = a * x + w
+            m = max(m, abs(x))
+        peak[i], final[i] = m, x
+    return {"peak": peak, "final": final}
+
+
+def study(executor=None, chunk_size=7, task=tasks.walk, **kw) -> dict:
+    sh = kw.pop("shared", None) or tasks.shared()
+    return par.run_chunks(task, N, chunk_size=chunk_size, shared=sh, prepare=tasks.prepare,
+                          executor=executor, progress=False, **kw)
+
+
+# ------------------------------------------------------------------------------ streams, chunks
+def test_run_stream_is_the_spawned_child_of_its_index():
+    children = np.random.SeedSequence(99).spawn(12)
+    for i in (0, 5, 11):
+        assert np.array_equal(par.run_seed(99, i).generate_state(4), children[i].generate_state(4))
+        assert np.array_equal(par.run_rng(99, i).standard_normal(3),
+                              np.random.default_rng(children[i]).standard_normal(3))
+    assert not np.array_equal(par.run_rng(99, 1).standard_normal(3), par.run_rng(99, 2).standard_normal(3))
+
+
+def test_chunks_cover_the_runs_in_order():
+    assert par.chunks(10, 4) == [Chunk(0, 4), Chunk(4, 8), Chunk(8, 10)]
+    assert par.chunks(3, 10) == [Chunk(0, 3)]
+    for bad in ((0, 3), (5, 0), (5, 1.5)):
+        with pytest.raises(ValueError):
+            par.chunks(*bad)
+
+
+def test_merge_orders_rows_and_names_missing_and_duplicated_runs():
+    parts = [ChunkResult(Chunk(4, 8), {"v": np.arange(4, 8)}), ChunkResult(Chunk(0, 4), {"v": np.arange(4)})]
+    assert np.array_equal(par.merge(parts, 8)["v"], np.arange(8))
+    with pytest.raises(ValueError, match=r"missing: 8\.\.9"):
+        par.merge(parts, 10)
+    with pytest.raises(ValueError, match=r"more than once: 2\.\.3"):
+        par.merge(parts + [ChunkResult(Chunk(2, 4), {"v": np.arange(2)})], 8)
+    with pytest.raises(ValueError, match="expected 4 rows"):
+        ChunkResult(Chunk(0, 4), {"v": np.arange(3)})
+
+
+# ------------------------------------------------------------------------------ in process
+def test_values_do_not_depend_on_the_chunk_size():
+    ref = reference_values()
+    for size in (1, 7, N):
+        out = study(chunk_size=size)
+        np.testing.assert_allclose(out["peak"], ref["peak"], rtol=1e-12)
+        np.testing.assert_allclose(out["final"], ref["final"], rtol=1e-12, atol=1e-12)
+        assert np.array_equal(out["index"], np.arange(N))
+        assert np.array_equal(out["peak"], study(chunk_size=7)["peak"])
+
+
+def test_portable_function_pickles_as_its_serialization_and_compiles(tmp_path):
+    f = tasks.walk_function()
+    pf = par.PortableFunction(f, compile=True, cache=str(tmp_path))
+    blob = pickle.dumps(pf)
+    assert len(blob) < len(pf.text) + 500
+    back = pickle.loads(blob)
+    W = np.linspace(-1, 1, tasks.STEPS)[None, :]
+    compiled = back.load()
+    assert compiled.class_name() != f.class_name()  # an external, not the MX function
+    assert list(tmp_path.glob("*.so"))
+    np.testing.assert_allclose(np.asarray(compiled(0.7, W)[0]), np.asarray(f(0.7, W)[0]), rtol=1e-14)
+    assert back.load() is compiled  # once per process
+
+
+def test_a_failing_run_is_named_with_its_input():
+    def prepare(chunk):
+        a = tasks.prepare(chunk)
+        a[chunk.indices == 37] = np.nan
+        return a
+
+    with pytest.raises(par.ChunkFailed) as info:
+        par.run_chunks(tasks.walk, N, chunk_size=10, shared=tasks.shared(), prepare=prepare,
+                       describe=lambda i: f"coefficient {prepare(Chunk(i, i + 1))[0]}", progress=False)
+    assert info.value.index == 37 and info.value.chunk == Chunk(30, 40)
+    assert "run 37 (runs 30..39)" in str(info.value) and "coefficient nan" in str(info.value)
+
+
+def test_interrupted_study_resumes_from_the_chunks_on_disk(tmp_path):
+    sig = {"study": "walk", "runs": N, "chunk": 7}
+
+    def stop_after_two(res, seen=[]):
+        seen.append(res)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        study(store=ChunkStore(tmp_path, sig), on_result=stop_after_two)
+    assert len(list(tmp_path.glob("chunk-*.npz"))) == 2
+    assert not list(tmp_path.glob(".*"))  # no temporary file left
+
+    computed = []
+    out = study(store=ChunkStore(tmp_path, sig, resume=True), on_result=computed.append)
+    assert len(computed) == len(par.chunks(N, 7)) - 2
+    assert all(np.array_equal(out[k], v) for k, v in study().items())
+    with pytest.raises(ValueError, match=r"another study .*'runs'"):
+        ChunkStore(tmp_path, {**sig, "runs": N + 1}, resume=True)
+    ChunkStore(tmp_path, sig)  # without resume: afresh
+    assert not list(tmp_path.glob("chunk-*.npz"))
+
+
+def test_without_dask_the_options_say_what_to_install(monkeypatch):
+    assert isinstance(par.make_executor(), par.InProcess)
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(par.DaskMissing, match=r"pip install 'eomc\[dask\]'"):
+        par.make_executor(workers=2)
+
+
+# ------------------------------------------------------------------------------ Dask
+@pytest.fixture(scope="module")
+def cluster2():
+    pytest.importorskip("distributed")
+    with par.DaskExecutor(workers=2, dashboard=False, quiet=True) as ex:
+        yield ex
+
+
+def test_one_process_two_and_four_workers_are_bit_identical(cluster2, tmp_path):
+    sh = tasks.shared(compile=True, cache=str(tmp_path))
+    one = study(shared=sh)
+    two = study(cluster2, shared=sh)
+    with par.DaskExecutor(workers=4, dashboard=False, quiet=True) as ex4:
+        assert ex4.workers == 4
+        four = study(ex4, shared=sh)
+    for name in ("peak", "final", "index"):
+        assert np.array_equal(one[name], two[name]) and np.array_equal(one[name], four[name])
+    np.testing.assert_allclose(one["peak"], reference_values()["peak"], rtol=1e-12)
+
+
+def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
+    sh = tasks.shared(log=str(tmp_path))
+    killed = []
+
+    def kill_the_sender(res):
+        if not killed:
+            pid = int(res.values["pid"][0])
+            assert pid != os.getpid()
+            os.kill(pid, signal.SIGKILL)  # it has already started its next chunk
+            killed.append(pid)
+
+    out = study(cluster2, task=tasks.slow_walk, chunk_size=5, shared=sh, on_result=kill_the_sender)
+    ref = study(shared=tasks.shared())
+    assert all(np.array_equal(out[k], ref[k]) for k in ("peak", "final", "index"))
+    starts = [p.name.split("-") for p in tmp_path.iterdir()]
+    on_killed = {int(c) for c, pid in starts if int(pid) == killed[0]}
+    finished_elsewhere = {int(c) for c, pid in zip(out["index"][::5], out["pid"][::5]) if pid != killed[0]}
+    assert on_killed & finished_elsewhere, "no chunk was running on the killed worker"
+    cluster2.client.wait_for_workers(2, timeout=30)
+
+
+def test_a_failing_run_on_a_worker_is_named(cluster2):
+    def prepare(chunk):
+        a = tasks.prepare(chunk)
+        a[chunk.indices == 12] = np.inf
+        return a
+
+    with pytest.raises(par.ChunkFailed, match=r"run 12 \(runs 10\.\.19\) failed: ValueError"):
+        par.run_chunks(tasks.walk, N, chunk_size=10, shared=tasks.shared(), prepare=prepare,
+                       executor=cluster2, progress=False)
