@@ -37,14 +37,14 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
 __all__ = [
-    "Chunk", "ChunkResult", "chunks", "merge", "run_seed", "run_rng", "PortableFunction",
+    "Chunk", "Block", "ChunkResult", "StudyResult", "chunks", "merge", "run_seed", "run_rng", "PortableFunction",
     "ChunkStore", "ChunkFailed", "DaskMissing", "InProcess", "DaskExecutor", "make_executor",
     "run_chunks", "DASK_HINT",
 ]
@@ -95,20 +95,65 @@ def run_rng(root: int | Sequence[int], index: int) -> np.random.Generator:
 
 
 @dataclass
+class Block:
+    """What a task may return: per-run ``rows`` and per-chunk ``totals`` (partial sums).
+
+    A task that has only rows may return the ``rows`` dict itself. Totals are handed back in
+    chunk order, so a reduction over them does not depend on the order chunks finish in.
+    """
+
+    rows: dict[str, np.ndarray]
+    totals: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
 class ChunkResult:
-    """A chunk's per-run values: every array has ``len(chunk)`` rows (run ``chunk.start`` first)."""
+    """A chunk's values: ``rows`` arrays have ``len(chunk)`` rows (run ``chunk.start`` first)."""
 
     chunk: Chunk
-    values: dict[str, np.ndarray]
+    rows: dict[str, np.ndarray]
+    totals: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name, v in self.values.items():
+        for name, v in self.rows.items():
             if np.ndim(v) < 1 or np.shape(v)[0] != len(self.chunk):
                 raise ValueError(f"chunk {self.chunk}: result {name!r} has shape {np.shape(v)}, "
                                  f"expected {len(self.chunk)} rows (one per run)")
 
+    @classmethod
+    def of(cls, chunk: Chunk, out: "Block | Mapping[str, Any]") -> "ChunkResult":
+        """From a task's return value."""
+        if not isinstance(out, Block):
+            out = Block(dict(out))
+        as_arrays = lambda d: {k: np.asarray(v) for k, v in d.items()}  # noqa: E731
+        return cls(chunk, as_arrays(out.rows), as_arrays(out.totals))
 
-def merge(results: Sequence[ChunkResult], n_runs: int) -> dict[str, np.ndarray]:
+
+@dataclass
+class StudyResult:
+    """Every chunk of a study, checked and in run-index order.
+
+    Attributes
+    ----------
+    rows : dict of arrays
+        Per-run values, ``n_runs`` rows each, run 0 first.
+    totals : list of dict
+        Per-chunk totals, in chunk order.
+    chunks : list of Chunk
+    computed : int
+        Chunks computed by this call (the others came from the store).
+    seconds : float
+        Wall time of the call.
+    """
+
+    rows: dict[str, np.ndarray]
+    totals: list[dict[str, np.ndarray]]
+    chunks: list[Chunk]
+    computed: int = 0
+    seconds: float = 0.0
+
+
+def merge(results: Sequence[ChunkResult], n_runs: int) -> StudyResult:
     """Rows of every chunk in run-index order, after checking each index occurs exactly once.
 
     Raises
@@ -127,12 +172,14 @@ def merge(results: Sequence[ChunkResult], n_runs: int) -> dict[str, np.ndarray]:
         if bad.any():
             idx = np.flatnonzero(bad)
             raise ValueError(f"merge: {idx.size} run(s) {what}: {_ranges(idx)}")
-    names = set(results[0].values)
+    names = (set(results[0].rows), set(results[0].totals))
     for r in results:
-        if set(r.values) != names:
-            raise ValueError(f"merge: chunk {r.chunk} has results {sorted(r.values)}, others {sorted(names)}")
+        if (set(r.rows), set(r.totals)) != names:
+            raise ValueError(f"merge: chunk {r.chunk} has results {sorted(r.rows)} + {sorted(r.totals)}, "
+                             f"others {sorted(names[0])} + {sorted(names[1])}")
     ordered = sorted(results, key=lambda r: r.chunk)
-    return {n: np.concatenate([np.asarray(r.values[n]) for r in ordered]) for n in sorted(names)}
+    rows = {n: np.concatenate([r.rows[n] for r in ordered]) for n in sorted(names[0])}
+    return StudyResult(rows, [r.totals for r in ordered], [r.chunk for r in ordered])
 
 
 def _ranges(idx: np.ndarray, most: int = 5) -> str:
@@ -240,7 +287,8 @@ class ChunkStore:
         import io
 
         buf = io.BytesIO()
-        np.savez(buf, **result.values)
+        np.savez(buf, **{f"rows.{k}": v for k, v in result.rows.items()},
+                 **{f"totals.{k}": v for k, v in result.totals.items()})
         _atomic_write(self._path(result.chunk), buf.getvalue())
 
     def load(self, wanted: Sequence[Chunk]) -> dict[Chunk, ChunkResult]:
@@ -250,7 +298,11 @@ class ChunkStore:
             p = self._path(c)
             if p.exists():
                 with np.load(p) as z:
-                    out[c] = ChunkResult(c, {k: z[k] for k in z.files})
+                    part = {"rows": {}, "totals": {}}
+                    for k in z.files:
+                        kind, name = k.split(".", 1)
+                        part[kind][name] = z[k]
+                out[c] = ChunkResult(c, part["rows"], part["totals"])
         return out
 
 
@@ -461,13 +513,14 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
                prepare: Callable[[Chunk], Any] | None = None, describe: Callable[[int], str] | None = None,
                executor=None, store: ChunkStore | None = None, progress: bool = True,
                label: str = "chunks", on_result: Callable[[ChunkResult], None] | None = None,
-               ) -> dict[str, np.ndarray]:
-    """Compute every chunk of a study and return the per-run values in run-index order.
+               ) -> StudyResult:
+    """Compute every chunk of a study: per-run rows in run-index order, totals in chunk order.
 
     Parameters
     ----------
     task : callable
-        Module-level ``task(shared, chunk, payload) -> {name: (len(chunk), ...) array}``.
+        Module-level ``task(shared, chunk, payload)`` returning ``{name: (len(chunk), ...) array}``
+        or a :class:`Block` (rows and per-chunk totals).
     n_runs, chunk_size : int
         Runs of the study and runs per chunk (the chunk bounds depend on these only).
     shared : object
@@ -485,6 +538,10 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
         One tqdm bar over chunks with runs per second (on stderr).
     on_result : callable, optional
         Called with each new chunk result as it arrives (tests use it to inject faults).
+
+    Returns
+    -------
+    StudyResult
 
     Raises
     ------
@@ -514,7 +571,7 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
         for chunk, values, err in executor.imap(task, shared, jobs()):
             if err is not None:
                 raise _narrow(lambda sub: task(shared, sub, prepare(sub)), describe, chunk, err) from err
-            res = ChunkResult(chunk, {k: np.asarray(v) for k, v in values.items()})
+            res = ChunkResult.of(chunk, values)
             done[chunk] = res
             if store is not None:
                 store.save(res)
@@ -530,7 +587,9 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
         raise
     finally:
         bar.close()
-    return merge(list(done.values()), n_runs)
+    out = merge(list(done.values()), n_runs)
+    out.computed, out.seconds = len(left), time.perf_counter() - t0
+    return out
 
 
 def _progress(total: int, initial: int, label: str, enabled: bool):

@@ -9,7 +9,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from runtime.parallel import Chunk, PortableFunction, run_rng
+from runtime.parallel import Block, Chunk, PortableFunction, run_rng
 
 STEPS = 40
 
@@ -54,3 +54,9 @@ def slow_walk(shared: dict, chunk: Chunk, a: np.ndarray) -> dict:
     out = walk(shared, chunk, a)
     out["pid"] = np.full(len(chunk), os.getpid())
     return out
+
+
+def walk_with_total(shared: dict, chunk: Chunk, a: np.ndarray) -> Block:
+    """:func:`walk` with the chunk's sum of peaks as a per-chunk total."""
+    rows = walk(shared, chunk, a)
+    return Block(rows, {"sum": rows["peak"].sum()})

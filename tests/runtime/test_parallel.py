@@ -34,7 +34,7 @@ def reference_values(n: int = N, root: int = 2024) -> dict:
 def study(executor=None, chunk_size=7, task=tasks.walk, **kw) -> dict:
     sh = kw.pop("shared", None) or tasks.shared()
     return par.run_chunks(task, N, chunk_size=chunk_size, shared=sh, prepare=tasks.prepare,
-                          executor=executor, progress=False, **kw)
+                          executor=executor, progress=False, **kw).rows
 
 
 # ------------------------------------------------------------------------------ streams, chunks
@@ -56,12 +56,14 @@ def test_chunks_cover_the_runs_in_order():
 
 
 def test_merge_orders_rows_and_names_missing_and_duplicated_runs():
-    parts = [ChunkResult(Chunk(4, 8), {"v": np.arange(4, 8)}), ChunkResult(Chunk(0, 4), {"v": np.arange(4)})]
-    assert np.array_equal(par.merge(parts, 8)["v"], np.arange(8))
+    parts = [ChunkResult(Chunk(4, 8), {"v": np.arange(4, 8)}, {"s": 2}), ChunkResult(Chunk(0, 4), {"v": np.arange(4)}, {"s": 1})]
+    merged = par.merge(parts, 8)
+    assert np.array_equal(merged.rows["v"], np.arange(8))
+    assert [t["s"] for t in merged.totals] == [1, 2] and merged.chunks == [Chunk(0, 4), Chunk(4, 8)]
     with pytest.raises(ValueError, match=r"missing: 8\.\.9"):
         par.merge(parts, 10)
     with pytest.raises(ValueError, match=r"more than once: 2\.\.3"):
-        par.merge(parts + [ChunkResult(Chunk(2, 4), {"v": np.arange(2)})], 8)
+        par.merge(parts + [ChunkResult(Chunk(2, 4), {"v": np.arange(2)}, {"s": 3})], 8)
     with pytest.raises(ValueError, match="expected 4 rows"):
         ChunkResult(Chunk(0, 4), {"v": np.arange(3)})
 
@@ -113,13 +115,16 @@ def test_interrupted_study_resumes_from_the_chunks_on_disk(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        study(store=ChunkStore(tmp_path, sig), on_result=stop_after_two)
+        study(task=tasks.walk_with_total, store=ChunkStore(tmp_path, sig), on_result=stop_after_two)
     assert len(list(tmp_path.glob("chunk-*.npz"))) == 2
     assert not list(tmp_path.glob(".*"))  # no temporary file left
 
     computed = []
-    out = study(store=ChunkStore(tmp_path, sig, resume=True), on_result=computed.append)
-    assert len(computed) == len(par.chunks(N, 7)) - 2
+    res = par.run_chunks(tasks.walk_with_total, N, chunk_size=7, shared=tasks.shared(), prepare=tasks.prepare,
+                         store=ChunkStore(tmp_path, sig, resume=True), on_result=computed.append, progress=False)
+    assert len(computed) == res.computed == len(par.chunks(N, 7)) - 2
+    out = res.rows
+    assert [float(t["sum"]) for t in res.totals] == [float(out["peak"][c.start:c.stop].sum()) for c in res.chunks]
     assert all(np.array_equal(out[k], v) for k, v in study().items())
     with pytest.raises(ValueError, match=r"another study .*'runs'"):
         ChunkStore(tmp_path, {**sig, "runs": N + 1}, resume=True)
@@ -160,7 +165,7 @@ def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
 
     def kill_the_sender(res):
         if not killed:
-            pid = int(res.values["pid"][0])
+            pid = int(res.rows["pid"][0])
             assert pid != os.getpid()
             os.kill(pid, signal.SIGKILL)  # it has already started its next chunk
             killed.append(pid)
