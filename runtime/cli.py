@@ -12,7 +12,7 @@ import sys
 from importlib import resources
 from pathlib import Path
 
-from .studies import available
+from .studies import Option, available
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -34,9 +34,29 @@ def _report(args: argparse.Namespace) -> int:
     study = available()[args.model]
     if args.only is not None and args.only not in study.parts:
         args.parser.error(f"--only for {study.name} must be one of {list(study.parts)}, got {args.only!r}")
+    declared = {o.name for o in study.options}
+    given = {o.name: getattr(args, o.name) for o in _options(available())
+             if getattr(args, o.name) not in (None, False)}
+    foreign = sorted(set(given) - declared)
+    if foreign:
+        args.parser.error(f"{', '.join('--' + n for n in foreign)}: not an option of {study.name} "
+                          f"(its options: {', '.join('--' + n for n in sorted(declared)) or 'none'})")
     out = args.out or Path("reports") / args.model
-    study.run_report(out=Path(out), quick=args.quick, only=args.only)
+    try:
+        study.run_report(out=Path(out), quick=args.quick, only=args.only, **given)
+    except KeyboardInterrupt:
+        return 130
     return 0
+
+
+def _options(studies) -> list[Option]:
+    """Every option some study declares, once (a name must mean the same in every study)."""
+    seen: dict[str, Option] = {}
+    for s in studies.values():
+        for o in s.options:
+            if seen.setdefault(o.name, o) != o:
+                raise ValueError(f"study {s.name}: option --{o.name} differs from another study's")
+    return list(seen.values())
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -114,6 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="reduced grids and run counts (what `make demo` uses)")
     p.add_argument("--only", default=None, help="run one part of the study only")
     p.add_argument("--out", type=Path, default=None, help="output folder (default reports/<model>)")
+    for o in _options(studies):
+        users = ", ".join(s.name for s in studies.values() if o in s.options)
+        if o.flag:
+            p.add_argument(f"--{o.name.replace('_', '-')}", dest=o.name, action="store_true",
+                           help=f"{o.help} [{users}]")
+        else:
+            p.add_argument(f"--{o.name.replace('_', '-')}", dest=o.name, type=o.type, default=None,
+                           metavar=o.metavar, help=f"{o.help} [{users}]")
     p.set_defaults(func=_report, parser=p)
     p = sub.add_parser("bench", help="benchmarks that live in the runtime (mpc: ours vs CasADi qpsol vs do-mpc)")
     p.add_argument("what", choices=["mpc"])

@@ -46,7 +46,7 @@ import numpy as np
 __all__ = [
     "Chunk", "Block", "ChunkResult", "StudyResult", "chunks", "merge", "run_seed", "run_rng", "PortableFunction",
     "ChunkStore", "ChunkFailed", "DaskMissing", "InProcess", "DaskExecutor", "make_executor",
-    "run_chunks", "DASK_HINT",
+    "run_chunks", "Parallel", "DASK_HINT",
 ]
 
 DASK_HINT = "pip install 'eomc[dask]'"
@@ -337,6 +337,7 @@ class InProcess:
 
     workers = 1
     description = "in process"
+    task_threads: int | None = None  # the study's own default
 
     def imap(self, task: Task, shared: Any, jobs: Iterator[tuple[Chunk, Any]], window: int | None = None
              ) -> Iterator[tuple[Chunk, Any, BaseException | None]]:
@@ -401,6 +402,13 @@ class DaskExecutor:
             self.description = f"Dask LocalCluster, {workers} worker process(es)"
         if not quiet:
             print(f"{self.description}; dashboard: {self.dashboard_link}", file=sys.stderr)
+
+    @property
+    def task_threads(self) -> int:
+        """Threads a task may use: the cores a LocalCluster worker has to itself, else 1."""
+        if self.cluster is None:
+            return 1
+        return max(1, (os.cpu_count() or 1) // max(1, len(self.cluster.workers)))
 
     @property
     def dashboard_link(self) -> str:
@@ -512,8 +520,8 @@ class ChunkFailed(RuntimeError):
 def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
                prepare: Callable[[Chunk], Any] | None = None, describe: Callable[[int], str] | None = None,
                executor=None, store: ChunkStore | None = None, progress: bool = True,
-               label: str = "chunks", on_result: Callable[[ChunkResult], None] | None = None,
-               ) -> StudyResult:
+               label: str = "chunks", unit: str = "runs",
+               on_result: Callable[[ChunkResult], None] | None = None) -> StudyResult:
     """Compute every chunk of a study: per-run rows in run-index order, totals in chunk order.
 
     Parameters
@@ -536,6 +544,8 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
         Chunks already there are not recomputed; new ones are written as they finish.
     progress : bool
         One tqdm bar over chunks with runs per second (on stderr).
+    label, unit : str
+        The bar's title and what a run is called in its rate (``runs``, ``points``).
     on_result : callable, optional
         Called with each new chunk result as it arrives (tests use it to inject faults).
 
@@ -577,7 +587,7 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
                 store.save(res)
             runs_now += len(chunk)
             bar.update(1)
-            bar.set_postfix_str(f"{runs_now / max(time.perf_counter() - t0, 1e-9):.1f} runs/s")
+            bar.set_postfix_str(f"{runs_now / max(time.perf_counter() - t0, 1e-9):.1f} {unit}/s")
             if on_result is not None:
                 on_result(res)
     except KeyboardInterrupt:
@@ -632,3 +642,59 @@ def _first_failing(attempt: Callable[[Chunk], Any], chunk: Chunk) -> int | None:
 
 def _is_worker_loss(err: BaseException) -> bool:
     return type(err).__name__ in ("KilledWorker", "CancelledError", "FutureCancelledError")
+
+
+# =========================================================================== a study's settings
+class Parallel:
+    """Where a study's chunks run and where they are kept: executor, chunk folder, resume.
+
+    Parameters
+    ----------
+    executor : InProcess or DaskExecutor, optional
+        Default :class:`InProcess`.
+    folder : path, optional
+        Chunks of each part go to ``folder / name`` (none kept when omitted).
+    resume : bool
+        Reuse the chunks found there (:class:`ChunkStore`).
+    progress : bool
+        Show the progress bar.
+    """
+
+    def __init__(self, executor=None, folder: Path | str | None = None, resume: bool = False,
+                 progress: bool = True) -> None:
+        self.executor = executor or InProcess()
+        self.folder = None if folder is None else Path(folder)
+        self.resume, self.progress = bool(resume), bool(progress)
+
+    @classmethod
+    def from_options(cls, folder: Path | str | None = None, workers: int | None = None,
+                     scheduler: str | None = None, resume: bool = False, progress: bool = True) -> "Parallel":
+        """From the CLI options (``--workers``, ``--scheduler``, ``--resume``)."""
+        return cls(make_executor(workers, scheduler), folder, resume, progress)
+
+    @property
+    def task_threads(self) -> int | None:
+        """Threads one task may use (None: the study's default)."""
+        return self.executor.task_threads
+
+    def run(self, name: str, task: Task, n_runs: int, *, chunk_size: int, signature: Mapping[str, Any],
+            shared: Any = None, prepare: Callable[[Chunk], Any] | None = None,
+            describe: Callable[[int], str] | None = None, label: str | None = None,
+            unit: str = "runs") -> StudyResult:
+        """:func:`run_chunks` for one part of a study, its chunks kept under ``folder / name``."""
+        store = None
+        if self.folder is not None:
+            sig = {"name": name, "runs": int(n_runs), "chunk_size": int(chunk_size), **signature}
+            store = ChunkStore(self.folder / name, sig, resume=self.resume)
+        return run_chunks(task, n_runs, chunk_size=chunk_size, shared=shared, prepare=prepare,
+                          describe=describe, executor=self.executor, store=store, progress=self.progress,
+                          label=label or name, unit=unit)
+
+    def close(self) -> None:
+        self.executor.close()
+
+    def __enter__(self) -> "Parallel":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

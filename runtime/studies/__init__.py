@@ -3,6 +3,9 @@
 A study is a package ``runtime/studies/<name>/`` whose ``__init__`` calls :func:`register`
 with its ``run_report`` (and optionally a short ``demo``). The CLI and ``make demo`` find
 every registered study through :func:`available`; adding a study changes no other file.
+A study declares the extra options its ``run_report`` takes (:class:`Option`); the CLI offers
+them as ``--name`` and passes the ones given as keywords (:data:`PARALLEL_OPTIONS`: run count
+and where the chunks run, :mod:`runtime.parallel`).
 """
 
 from __future__ import annotations
@@ -12,11 +15,46 @@ import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 
 class RunReport(Protocol):
-    def __call__(self, out: Path, quick: bool = False, only: str | None = None) -> object: ...
+    def __call__(self, out: Path, quick: bool = False, only: str | None = None, **options: Any) -> object: ...
+
+
+@dataclass(frozen=True)
+class Option:
+    """An option of a study's ``run_report``, offered by the CLI as ``--<name>``.
+
+    Attributes
+    ----------
+    name : str
+        Keyword of ``run_report`` (dashes on the command line, underscores here).
+    help : str
+    type : callable
+        Converts the command-line text (ignored for flags).
+    flag : bool
+        A switch (``--resume``) rather than an option with a value.
+    metavar : str, optional
+    """
+
+    name: str
+    help: str
+    type: Callable[[str], Any] = str
+    flag: bool = False
+    metavar: str | None = None
+
+
+PARALLEL_OPTIONS = (
+    Option("runs", "total Monte Carlo runs over the study's table (split evenly over its cells)", int,
+           metavar="N"),
+    Option("workers", "run the chunks on a Dask LocalCluster of N worker processes "
+           "(pip install 'eomc[dask]')", int, metavar="N"),
+    Option("scheduler", "run the chunks on the running Dask scheduler at ADDRESS (tcp://host:8786)",
+           metavar="ADDRESS"),
+    Option("resume", "continue from the finished chunks an interrupted run left in the output folder",
+           flag=True),
+)
 
 
 @dataclass(frozen=True)
@@ -30,9 +68,12 @@ class Study:
     title : str
         One line for ``--help``.
     run_report : callable
-        ``run_report(out, quick=False, only=None)`` writes ``report.md``, ``report.json`` and figures.
+        ``run_report(out, quick=False, only=None, **options)`` writes ``report.md``,
+        ``report.json`` and figures.
     parts : tuple of str
         Values accepted by ``--only``.
+    options : tuple of Option
+        Further keywords ``run_report`` accepts (e.g. :data:`PARALLEL_OPTIONS`).
     demo : callable, optional
         A short run for ``make demo`` (no arguments).
     order : int
@@ -43,6 +84,7 @@ class Study:
     title: str
     run_report: RunReport
     parts: tuple[str, ...] = ()
+    options: tuple[Option, ...] = ()
     demo: Callable[[], None] | None = None
     order: int = 100
 

@@ -66,9 +66,9 @@ __all__ = [
     "Case", "Sweep", "Leonard", "MonteCarlo", "K_E_SI", "Q1", "Q2", "IX", "SIGMA_THETA", "PARTS", "run_report",
 ]
 
-from runtime.studies import Study, register
+from runtime.studies import PARALLEL_OPTIONS, Study, register
 
 from .demo import demo
 
 register(Study("leonard", "Leonard: GPS navigation study (thesis 000, Chapters 2 and 4)", run_report,
-               parts=PARTS, demo=demo, order=10))
+               parts=PARTS, options=PARALLEL_OPTIONS, demo=demo, order=10))

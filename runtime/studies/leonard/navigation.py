@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,6 +36,9 @@ from .setup import (
     Sweep,
     Variant,
 )
+
+
+SWEEP_CHUNK = 2048   # grid points per block of a parallel Kalman sweep
 
 
 # --------------------------------------------------------------------------- the study
@@ -146,10 +151,12 @@ class Leonard:
 
     # ---- Kalman covariance sweeps --------------------------------------------------------
     def kalman(self, c: ArrayLike, s: ArrayLike, b: ArrayLike = POS_B, *, case: Case, variant: Variant = DEFAULT,
-               want: str | None = None) -> Sweep:
+               want: str | None = None, parallel: Any = None) -> Sweep:
         """Steady-state Kalman standard deviations on the broadcast grid of ``c, s, b``.
 
-        One batched Riccati solve (:func:`steady_state_kalman_batch`) for the whole grid.
+        One batched Riccati solve (:func:`steady_state_kalman_batch`) for the whole grid, or,
+        with ``parallel`` and more than :data:`SWEEP_CHUNK` grid points, one per block of
+        that many points, on ``parallel``'s executor.
 
         Parameters
         ----------
@@ -159,11 +166,28 @@ class Leonard:
         variant : Variant
         want : {'posterior', 'prior'}, optional
             Overrides ``variant.covariance``.
+        parallel : runtime.parallel.Parallel, optional
+            Where the grid blocks run (the values do not depend on it).
         """
         if want not in (None, "posterior", "prior"):
             raise ValueError(f"Leonard.kalman: want must be 'posterior' or 'prior', got {want!r}")
         shape = np.broadcast_shapes(np.shape(c), np.shape(s), np.shape(b))
         P = self.params(c, s, b, V=case.V, variant=variant)
+        if parallel is None or len(P) <= SWEEP_CHUNK:
+            cov, failed = self.kalman_covariances(P, case, variant, want)
+        else:
+            key = hashlib.sha256(P.tobytes() + repr((case, variant.name, want)).encode()).hexdigest()[:12]
+            res = parallel.run(f"kalman-{key}", kalman_block, len(P), chunk_size=SWEEP_CHUNK,
+                               signature={"case": repr(case), "variant": variant.name, "want": want, "grid": key},
+                               shared=(self.model.name, case, variant, want),
+                               prepare=lambda ch: P[ch.start:ch.stop], label=f"Kalman sweep, {len(P)} points", unit="points",
+                               describe=lambda i: f"parameters {dict(zip(self.model.param_names, P[i]))}")
+            cov, failed = res.rows["cov"], res.rows["failed"]
+        return self._sweep(cov, P, failed, shape)
+
+    def kalman_covariances(self, P: np.ndarray, case: Case, variant: Variant = DEFAULT,
+                           want: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Steady-state covariances (N, 5, 5) and failure flags (N,) for parameter rows ``P``."""
         Phi, _ = self.discrete(P, case.Ts, case.motor)
         H, Rm = self.sensors(P, case, variant)
         Q = self.process_noise(P, case.Ts, variant)
@@ -171,7 +195,7 @@ class Leonard:
         cov = kf.P_post if (want or variant.covariance) == "posterior" else kf.P_prior
         failed = np.zeros(len(P), dtype=bool)
         failed[kf.failed] = True
-        return self._sweep(cov, P, failed, shape)
+        return cov, failed
 
     def _sweep(self, cov: np.ndarray, P: np.ndarray, failed: np.ndarray, shape) -> Sweep:
         std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
@@ -289,3 +313,19 @@ class Leonard:
         return self._sweep(X, P, np.zeros(c.size, bool), c.shape)
 
 
+
+
+_STUDIES: dict[str, Leonard] = {}
+
+
+def kalman_block(shared: tuple, chunk, P: np.ndarray) -> dict:
+    """One block of a Kalman sweep on a worker: ``shared = (model name, case, variant, want)``.
+
+    The worker loads the generated model by name (once per process) and gets the block's
+    parameter rows ``P``; nothing else travels.
+    """
+    name, case, variant, want = shared
+    if name not in _STUDIES:
+        _STUDIES[name] = Leonard(load(name))
+    cov, failed = _STUDIES[name].kalman_covariances(np.asarray(P, float), case, variant, want)
+    return {"cov": cov, "failed": failed}

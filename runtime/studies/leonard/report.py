@@ -13,6 +13,7 @@ import numpy as np
 import scipy.optimize
 
 from runtime import ahp
+from runtime.parallel import Parallel
 
 from .monte_carlo import (
     MonteCarlo,
@@ -89,12 +90,13 @@ class _Grids:
 class _Builder:
     """Computes every part of the report; one method per part."""
 
-    def __init__(self, study: Leonard, grids: _Grids, report) -> None:
+    def __init__(self, study: Leonard, grids: _Grids, report, par: Parallel | None = None) -> None:
         from runtime.report import (
             load_thesis,  # local: keeps the study importable without matplotlib
         )
 
         self.st, self.g, self.rep = study, grids, report
+        self.par = par or Parallel()
         self.thesis = load_thesis(THESIS_FILE)
         self.progress = _progress()
         self.c = np.linspace(0.0, BODY, grids.n_c)
@@ -223,7 +225,8 @@ class _Builder:
             d = st.observability_drops(b=bk, case=Case(motor=False, forward=False), lo=-4, hi=6, n=201)
             sing.append(min(d, key=lambda s: abs(s - BODY)) if d else np.nan)
         s = np.linspace(0.0, 1.6, g.n_s)
-        sw = st.kalman(0.0, s[None, :], b[:, None], case=Case(motor=False, forward=False))
+        sw = st.kalman(0.0, s[None, :], b[:, None], case=Case(motor=False, forward=False),
+                       parallel=self.par)
         x = np.where(sw.failed, np.inf, sw["x"])
         fig, ax = self.figure("fig4_11", "Backward motion, C in the back, torque model: antenna "
                               "position of the unobservability singularity vs the mass centre B* "
@@ -256,10 +259,10 @@ class _Builder:
     def optimal_antenna(self, case: Case) -> tuple[float | None, float, np.ndarray]:
         """(intersection of the C-front and C-back curves, argmin of the worst case, worst case)."""
         st, s = self.st, self.s
-        ends = st.kalman(np.array([0.0, BODY])[:, None], s[None, :], case=case)
-        env = st.kalman(self.c[:, None], s[None, :], case=case)["x"].max(axis=0)
+        ends = st.kalman(np.array([0.0, BODY])[:, None], s[None, :], case=case, parallel=self.par)
+        env = st.kalman(self.c[:, None], s[None, :], case=case, parallel=self.par)["x"].max(axis=0)
         k = int(np.nanargmin(env))
-        diff = lambda sk: float(np.diff(st.kalman(np.array([0.0, BODY]), sk, case=case)["x"])[0])
+        diff = lambda sk: float(np.diff(st.kalman(np.array([0.0, BODY]), sk, case=case)["x"])[0])  # 2 points
         d = np.diff(ends["x"], axis=0)[0]
         sign = np.flatnonzero(np.sign(d[:-1]) != np.sign(d[1:]))
         cross = None
@@ -272,8 +275,8 @@ class _Builder:
         """Torque-model sweeps (Figs. 4.5-4.17) and the motor-model extremes (Fig. 4.19)."""
         st, c, s = self.st, self.c, self.s
         fwd, bwd = Case(motor=False), Case(motor=False, forward=False)
-        sw = {True: st.kalman(c[:, None], s[None, :], case=fwd),
-              False: st.kalman(c[:, None], s[None, :], case=bwd)}
+        sw = {True: st.kalman(c[:, None], s[None, :], case=fwd, parallel=self.par),
+              False: st.kalman(c[:, None], s[None, :], case=bwd, parallel=self.par)}
         self._fig4_5()
         self._fig4_6_7(sw[True])
         self._fig4_12_14(sw)
@@ -284,7 +287,7 @@ class _Builder:
     def _fig4_5(self) -> None:
         """Convergence of the covariance recursion (Fig. 4.5)."""
         hist = self.st.convergence(0.0, POS_S, case=Case(motor=False))
-        ss = self.st.kalman(0.0, POS_S, case=Case(motor=False)).std
+        ss = self.st.kalman(0.0, POS_S, case=Case(motor=False), parallel=self.par).std
         dev = np.abs(hist.std_post / ss - 1.0).max(axis=1)
         ok = dev < 0.01
         k = next(i for i in range(len(ok)) if ok[i:].all()) + 1
@@ -309,7 +312,7 @@ class _Builder:
         self.entry("fig4_6.forward.x.max", {DEFAULT.name: np.nanmax(x)})
         self.entry("fig4_6.forward.x.min", {DEFAULT.name: np.nanmin(x)})
         s_fine = np.linspace(0.0, 1.2, self.g.n_s_fine)
-        sw_b = st.kalman(0.0, s_fine, case=Case(motor=False, forward=False))
+        sw_b = st.kalman(0.0, s_fine, case=Case(motor=False, forward=False), parallel=self.par)
         xb = np.where(sw_b.failed, np.inf, sw_b["x"])
         self.entry("singularity.L_S_fig4_7", {DEFAULT.name: s_fine[int(np.argmax(xb))]},
                    note="peak of the backward S sweep (Fig. 4.7), C at the back")
@@ -385,8 +388,8 @@ class _Builder:
     def _fig4_17(self) -> None:
         """x vs C for the best torque-model configuration, both senses (Fig. 4.17)."""
         c = self.c
-        f = self.st.kalman(c, POS_S, case=Case(motor=False))["x"]
-        b = self.st.kalman(c, POS_S, case=Case(motor=False, forward=False))["x"]
+        f = self.st.kalman(c, POS_S, case=Case(motor=False), parallel=self.par)["x"]
+        b = self.st.kalman(c, POS_S, case=Case(motor=False, forward=False), parallel=self.par)["x"]
         mid = int(np.argmin(np.abs(c - POS_B)))
         self.entry("fig4_17.C_middle.backward_over_forward", {DEFAULT.name: b[mid] / f[mid]})
         fig, ax = self.figure("fig4_17", "Cross-track sigma vs C for the best torque-model "
@@ -400,7 +403,8 @@ class _Builder:
         """Motor model: optimal antenna position in both senses and the extreme-C curves (Fig. 4.19)."""
         st, c, s = self.st, self.c, self.s
         cases = {True: Case(motor=True), False: Case(motor=True, forward=False)}
-        sw = {fw: st.kalman(c[:, None], s[None, :], case=cs) for fw, cs in cases.items()}
+        sw = {fw: st.kalman(c[:, None], s[None, :], case=cs, parallel=self.par)
+              for fw, cs in cases.items()}
         opt = {}
         for fw, key in ((True, "optimal_S.with_motors"), (False, "optimal_S.with_motors.backward")):
             cross, argmin, env = self.optimal_antenna(cases[fw])
@@ -463,9 +467,10 @@ class _Builder:
         fig, axes = self.figure("fig4_20", "States' sigmas vs C with encoders of 500, 1000 and "
                                 "2000 PPR and without encoders (motor model, S middle, forward, Ts 0.5 s).",
                                 ncols=3, nrows=2, width=4.0, height=3.0)
-        curves = {"no encoders": st.kalman(c, POS_S, case=Case(encoders=False))}
+        curves = {"no encoders": st.kalman(c, POS_S, case=Case(encoders=False), parallel=self.par)}
         for res in (500, 1000, 2000):
-            curves[f"{res} PPR"] = st.kalman(c, POS_S, case=Case(encoders=True, resolution=res))
+            curves[f"{res} PPR"] = st.kalman(c, POS_S, case=Case(encoders=True, resolution=res),
+                                             parallel=self.par)
         for ax, state in zip(axes.ravel(), ("xdot",) + STATES):
             for lab, sw in curves.items():
                 ax.plot(c, sw[state], label=lab)
@@ -588,7 +593,8 @@ _L6 = ("the printed x-dot cells do not follow from the table's own phi and phi-d
        "the formula of Section 4.2.1 (erratum L6)")
 
 
-def run_report(out: Path, quick: bool = False, only: str | None = None) -> object:
+def run_report(out: Path, quick: bool = False, only: str | None = None, runs: int | None = None,
+               workers: int | None = None, scheduler: str | None = None, resume: bool = False) -> object:
     """Run the Leonard study and write ``out/report.md``, ``report.json`` and the figures.
 
     Parameters
@@ -599,6 +605,15 @@ def run_report(out: Path, quick: bool = False, only: str | None = None) -> objec
         Coarser grids and fewer Monte Carlo runs (what ``make demo`` uses).
     only : str, optional
         One part of :data:`PARTS`.
+    runs : int, optional
+        Monte Carlo runs in total over its table (both estimator forms x the C positions),
+        split evenly; default 200 per cell (quick: 40).
+    workers, scheduler : optional
+        Run the Kalman sweep blocks and the Monte Carlo chunks on a Dask LocalCluster of
+        ``workers`` processes or on the scheduler at ``scheduler`` (:mod:`runtime.parallel`);
+        the numbers do not depend on it.
+    resume : bool
+        Reuse the chunks an interrupted run left in ``out/.chunks``.
 
     Returns
     -------
@@ -608,15 +623,23 @@ def run_report(out: Path, quick: bool = False, only: str | None = None) -> objec
 
     if only is not None and only not in PARTS:
         raise ValueError(f"run_report: only must be one of {PARTS}, got {only!r}")
+    grids = _Grids.make(quick)
+    if runs is not None:
+        cells = 2 * len(grids.mc_c)
+        if runs < 2 * cells or runs % cells:
+            raise ValueError(f"--runs {runs}: the Monte Carlo table has {cells} cells (2 estimator forms x "
+                             f"{len(grids.mc_c)} C positions); give a multiple of {cells}, at least {2 * cells}")
+        grids = dataclasses.replace(grids, mc_runs=runs // cells)
     t_start = time.perf_counter()
     rep = Report("leonard", "Leonard: GPS navigation study (thesis 000, Chapters 2 and 4) reproduced")
     rep.variants_doc = VARIANTS_DOC
-    b = _Builder(Leonard(), _Grids.make(quick), rep)
     timings = {}
-    for part in PARTS if only is None else (only,):
-        t0 = time.perf_counter()
-        getattr(b, part)()
-        timings[part] = round(time.perf_counter() - t0, 3)
+    with Parallel.from_options(Path(out) / ".chunks", workers, scheduler, resume) as par:
+        b = _Builder(Leonard(), grids, rep, par)
+        for part in PARTS if only is None else (only,):
+            t0 = time.perf_counter()
+            getattr(b, part)()
+            timings[part] = round(time.perf_counter() - t0, 3)
     rep.meta = {"quick": quick, "only": only, "grids": dataclasses.asdict(b.g), "seconds": timings}
     t0 = time.perf_counter()
     rep.write(out)   # figures first, then the json/md (rewritten below with the totals)
