@@ -50,11 +50,10 @@ trajectory (MPC, LQR and PD loops, the EKF-fed loop of a study).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
-from concurrent.futures import Executor
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -67,7 +66,8 @@ from runtime.plant import ConstrainedPlant
 from runtime.validation import as_gain, as_samples, as_vector, positive
 from runtime.validation import period as check_period
 
-__all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES"]
+__all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES", "batch_function",
+           "summarize", "loop_chunk", "LoopChunks", "run_noise"]
 
 LATENCY_MODELS = ("stamped", "current_reference", "all_late")
 DRIVES = ("force", "voltage", "voltage_open")
@@ -172,8 +172,8 @@ class Results:
         Longest stretch on the limiter [s]; ``saturated_fraction``: share of periods on it.
     left_workspace, diverged : (R,) bool arrays
         ``diverged = left_workspace or saturation_max >= saturation_time``.
-    final : (R, n_x) array
-        Final loop state (plant state ``[q; nu]`` first).
+    final : (R, n_x) array or None
+        Final loop state (plant state ``[q; nu]`` first); None from :meth:`ClosedLoop.simulate_chunks`.
     trace : dict or None
         With ``trace=True``: ``t`` (K,), ``e``, ``ed`` (R, K, k), ``u`` (R, K, n_u),
         ``saturated`` and ``residual`` (R, K), ``q`` (R, K, n_q).
@@ -188,7 +188,7 @@ class Results:
     saturated_fraction: np.ndarray
     left_workspace: np.ndarray
     diverged: np.ndarray
-    final: np.ndarray
+    final: np.ndarray | None
     trace: dict | None = None
     seconds: float = 0.0
     compile_info: dict = field(default_factory=dict)
@@ -405,27 +405,11 @@ class ClosedLoop:
         return self._compiled
 
     def _batch(self, K: int, n: int, trace: bool, shared: bool = True) -> ca.Function:
-        """``(X0 (n_x, n), REF (3k, K) or (3k, K n), NOISE (2k, K n), CFG (n_cfg, n))`` -> final states [, Y]."""
+        """:func:`batch_function` of the compiled step (cached)."""
         key = (K, n, trace, shared)
         if key not in self._batches:
-            run = self._horizon(K)
-            if not trace:
-                x0, R, W, cfg = (ca.MX.sym(run.name_in(i), run.sparsity_in(i)) for i in range(4))
-                run = ca.Function("run_final", [x0, R, W, cfg], [run(x0, R, W, cfg)[0]])
-            par = "thread" if self.threads > 1 and n > 1 else "serial"
-            opts = {"max_num_threads": self.threads} if par == "thread" else {}
-            self._batches[key] = run.map(f"runs{n}", par, n, [1] if shared else [], [], opts)
-        return self._batches[key]
-
-    def _horizon(self, K: int) -> ca.Function:
-        """One run over ``K`` periods: ``(x0, REF, NOISE, cfg) -> (x_K, Y)``.
-
-        Long horizons nest mapaccums (:func:`runtime.casadi_tools.mapaccum_nested`).
-        """
-        key = ("horizon", K)
-        if key not in self._batches:
-            step = self.compiled_step()
-            self._batches[key] = mapaccum_nested(step, K, constant=(3,), final_only=True)
+            self._batches[key] = batch_function(self.compiled_step(), K, n, trace=trace,
+                                                shared_reference=shared, threads=self.threads)
         return self._batches[key]
 
     # ------------------------------------------------------------------ inputs
@@ -477,7 +461,7 @@ class ClosedLoop:
     def simulate(self, q0: ArrayLike, reference: ArrayLike, runs: Sequence[Run], *, Ts: float,
                  nu0: ArrayLike | None = None,
                  workspace: float = 0.5, saturation_time: float = 1.0, trace: bool = False,
-                 chunk: int = 250, executor: Executor | None = None) -> Results:
+                 chunk: int = 250) -> Results:
         """Simulate every run over the reference's horizon, ``K`` controller periods.
 
         Parameters
@@ -500,12 +484,14 @@ class ClosedLoop:
             Also return the per-period histories (``R K n_y`` doubles).
         chunk : int
             Runs per compiled call (bounds the memory of the noise arrays).
-        executor : concurrent.futures.Executor, optional
-            Runs the chunks (e.g. a Dask client's executor); default: one after the other.
 
         Returns
         -------
         Results
+
+        See Also
+        --------
+        simulate_chunks : the same runs, made one chunk at a time, on a Dask cluster or in process.
         """
         runs = list(runs)
         check_period(Ts)
@@ -525,13 +511,94 @@ class ClosedLoop:
         for b in blocks:  # build the mapped functions here, not in worker threads
             self._batch(K, len(b), trace, shared)
         t0 = time.perf_counter()
-        jobs = [(self, X0[:, b], refs[0].T if shared else np.hstack([refs[i].T for i in b]), K,
-                 [runs[i].seed for i in b], cfgs[:, b], trace, shared) for b in blocks]
-        outs = list(executor.map(_run_block, *zip(*jobs))) if executor else [_run_block(*j) for j in jobs]
+        outs = [_run_block(self, X0[:, b], refs[0].T if shared else np.hstack([refs[i].T for i in b]), K,
+                           [runs[i].seed for i in b], cfgs[:, b], trace, shared) for b in blocks]
         seconds = time.perf_counter() - t0
         final = np.vstack([o[0] for o in outs])
         Y = np.concatenate([o[1] for o in outs]) if trace else None
         return self._results(final, Y, K, Ts, saturation_time, seconds)
+
+    def simulate_chunks(self, q0, reference, run_at: Callable[[int], Run], n_runs: int, *, Ts: float,
+                        parallel=None, name: str = "runs", chunk_size: int = 250, nu0=None,
+                        workspace: float = 0.5, saturation_time: float = 1.0,
+                        signature: Mapping | None = None) -> Results:
+        """``n_runs`` runs ``run_at(0) .. run_at(n_runs - 1)`` in chunks: in process or on Dask.
+
+        The runs of a chunk are made just before it is sent and only the per-run outcomes come
+        back (no final states, no traces), so memory stays flat in the number of runs. What
+        travels to a worker: the closed-loop period as a serialized CasADi function (compiled
+        there once into its own cache with ``backend='c'``), the reference, and per chunk
+        the initial states, packed run constants and seeds. The outcomes equal
+        :meth:`simulate`'s for the same runs, whatever the executor.
+
+        Parameters
+        ----------
+        q0 : (n_q,) array_like
+            Initial coordinates (shared by every run).
+        reference : (K, 3k) array_like
+            Shared reference (see :meth:`simulate`).
+        run_at : callable
+            ``run_at(index) -> Run``; its seed makes the run's noise.
+        n_runs : int
+        Ts, nu0, workspace, saturation_time
+            As in :meth:`simulate`.
+        parallel : runtime.parallel.Parallel, optional
+            Executor, chunk folder and resume (default: in process, nothing kept).
+        name : str
+            Folder of this study's chunks under ``parallel.folder``.
+        chunk_size : int
+            Runs per chunk (part of the result's identity, not of its values).
+        signature : mapping, optional
+            What else the runs depend on (for ``--resume``: a different study is never mixed in).
+
+        Returns
+        -------
+        Results
+            With ``final = None``; ``seconds``: wall time of all chunks.
+        """
+        from runtime.parallel import Parallel, PortableFunction
+
+        check_period(Ts)
+        for what, v in (("workspace", workspace), ("saturation_time", saturation_time)):
+            positive(f"simulate_chunks: {what}", v)
+        ref = self._reference_stack(reference, 1)[0]
+        parallel = parallel or Parallel()
+        self.compiled_step()  # compiled once here: workers on this machine find it in the cache
+        cache = None if self.cache is None else str(self.cache)
+        shared = LoopChunks(PortableFunction(self.step_function(), compile=self.backend == "c", cache=cache),
+                            ref.T.copy(), ref.shape[0], float(Ts), float(saturation_time), self._layout(),
+                            parallel.task_threads or self.threads)
+        X0_of = self._initial_states(q0, ref[0], Ts, nu0)
+
+        def prepare(chunk) -> tuple:
+            runs = [run_at(i) for i in chunk.indices]
+            cfgs = np.stack([self.run_constants(r, Ts, workspace) for r in runs], axis=1)
+            return np.stack([X0_of(r.plant) for r in runs], axis=1), cfgs, [r.seed for r in runs]
+
+        sig = {"model": self.model.name, "step": shared.step.key, "reference": _digest(ref), "Ts": Ts,
+               "workspace": workspace, "saturation_time": saturation_time, **(signature or {})}
+        res = parallel.run(name, loop_chunk, n_runs, chunk_size=chunk_size, shared=shared, prepare=prepare,
+                           describe=lambda i: repr(run_at(i)), signature=sig, label=f"{name}: {n_runs} runs")
+        rows = res.rows
+        return Results(error_max=rows["error_max"], rate_error_max=rows["rate_error_max"],
+                       constraint_max=rows["constraint_max"], saturation_max=rows["saturation_max"],
+                       saturated_fraction=rows["saturated_fraction"], left_workspace=rows["left_workspace"],
+                       diverged=rows["diverged"], final=None, seconds=res.seconds,
+                       compile_info=dict(self.compile_info))
+
+    def _initial_states(self, q0, reference_row, Ts: float, nu0) -> Callable[[ParamsLike], np.ndarray]:
+        """``plant parameters -> initial loop state``, memoized (runs often share their plant)."""
+        memo: dict = {}
+
+        def at(p: ParamsLike) -> np.ndarray:
+            key = _digest(self.model.param_vector(p))
+            if key not in memo:
+                if len(memo) > 64:
+                    memo.clear()
+                memo[key] = self.initial_state(q0, reference_row, Ts, nu0, p)
+            return memo[key]
+
+        return at
 
     @staticmethod
     def _per_run(v, n: int, n_runs: int, what: str) -> np.ndarray:
@@ -559,15 +626,8 @@ class ClosedLoop:
 
     def _results(self, final: np.ndarray, Y: np.ndarray | None, K: int, Ts: float,
                  saturation_time: float, seconds: float) -> Results:
-        S = self._split(final.T, self._layout())
-        streak_max = S["streak_max"][0] * Ts
-        left = S["bad"][0] > 0.5
-        res = Results(
-            error_max=S["err"].T.copy(), rate_error_max=S["rate"].T.copy(),
-            constraint_max=S["res"][0].copy(), saturation_max=streak_max,
-            saturated_fraction=S["sat"][0] / K, left_workspace=left,
-            diverged=left | (streak_max >= saturation_time - 1e-12),
-            final=final, seconds=seconds, compile_info=dict(self.compile_info))
+        res = Results(**summarize(final, self._layout(), K, Ts, saturation_time), final=final,
+                      seconds=seconds, compile_info=dict(self.compile_info))
         if Y is not None:
             k, n_u = self.k, self.plant.n_u
             res.trace = {"t": Ts * np.arange(K), "e": Y[:, :, :k], "ed": Y[:, :, k:2 * k],
@@ -657,10 +717,7 @@ def _run_block(loop: ClosedLoop, X0: np.ndarray, REF: np.ndarray, K: int, seeds:
                cfgs: np.ndarray, trace: bool, shared: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """One chunk of runs in one compiled call; each run's noise drawn from its own seed."""
     n = cfgs.shape[1]
-    W = np.empty((2 * loop.k, K * n))
-    for j, s in enumerate(seeds):
-        W[:, j * K:(j + 1) * K] = np.random.default_rng(s).standard_normal((K, 2 * loop.k)).T
-    out = loop._batch(K, n, trace, shared)(X0, REF, W, cfgs)
+    out = loop._batch(K, n, trace, shared)(X0, REF, run_noise(seeds, K, loop.k), cfgs)
     if not trace:
         return np.asarray(out).T, None
     final, Y = out
@@ -668,3 +725,75 @@ def _run_block(loop: ClosedLoop, X0: np.ndarray, REF: np.ndarray, K: int, seeds:
     return np.asarray(final).T, Y
 
 
+def run_noise(seeds: Sequence, K: int, k: int) -> np.ndarray:
+    """Standard-normal draws ``(2k, K n)``: run ``j``'s ``K`` columns from ``default_rng(seeds[j])``."""
+    W = np.empty((2 * k, K * len(seeds)))
+    for j, s in enumerate(seeds):
+        W[:, j * K:(j + 1) * K] = np.random.default_rng(s).standard_normal((K, 2 * k)).T
+    return W
+
+
+def batch_function(step: ca.Function, K: int, n: int, *, trace: bool = False, shared_reference: bool = True,
+                   threads: int = 1) -> ca.Function:
+    """``n`` runs of ``K`` periods of the closed-loop ``step`` in one call.
+
+    ``(X0 (n_x, n), REF (3k, K) or (3k, K n), NOISE (2k, K n), CFG (n_cfg, n))`` -> final states
+    ``(n_x, n)`` [and the trace ``Y``]; long horizons nest mapaccums
+    (:func:`runtime.casadi_tools.mapaccum_nested`), the runs are a CasADi map over ``threads``.
+    """
+    run = mapaccum_nested(step, K, constant=(3,), final_only=True)
+    if not trace:
+        x0, R, W, cfg = (ca.MX.sym(run.name_in(i), run.sparsity_in(i)) for i in range(4))
+        run = ca.Function("run_final", [x0, R, W, cfg], [run(x0, R, W, cfg)[0]])
+    par = "thread" if threads > 1 and n > 1 else "serial"
+    opts = {"max_num_threads": threads} if par == "thread" else {}
+    return run.map(f"runs{n}", par, n, [1] if shared_reference else [], [], opts)
+
+
+def summarize(final: np.ndarray, layout: Mapping[str, int], K: int, Ts: float, saturation_time: float) -> dict:
+    """Per-run outcomes (the :class:`Results` fields but ``final``) from final loop states ``(R, n_x)``."""
+    S = ClosedLoop._split(np.asarray(final).T, layout)
+    streak_max = S["streak_max"][0] * Ts
+    left = S["bad"][0] > 0.5
+    return {"error_max": S["err"].T.copy(), "rate_error_max": S["rate"].T.copy(),
+            "constraint_max": S["res"][0].copy(), "saturation_max": streak_max,
+            "saturated_fraction": S["sat"][0] / K, "left_workspace": left,
+            "diverged": left | (streak_max >= saturation_time - 1e-12)}
+
+
+@dataclass(frozen=True)
+class LoopChunks:
+    """What every worker gets once for :meth:`ClosedLoop.simulate_chunks` (small and portable)."""
+
+    step: Any            # runtime.parallel.PortableFunction of the closed-loop period
+    reference: np.ndarray  # (3k, K)
+    K: int
+    Ts: float
+    saturation_time: float
+    layout: dict
+    threads: int
+
+
+_CHUNK_BATCHES: dict[tuple, ca.Function] = {}
+
+
+def loop_chunk(shared: LoopChunks, chunk, payload: tuple) -> dict:
+    """One chunk of :meth:`ClosedLoop.simulate_chunks` (on a worker, or in process).
+
+    ``payload = (X0 (n_x, n), CFG (n_cfg, n), seeds)``; returns the per-run outcomes.
+    """
+    X0, cfgs, seeds = payload
+    n, key = cfgs.shape[1], (shared.step.key, shared.K, cfgs.shape[1], shared.threads)
+    if key not in _CHUNK_BATCHES:
+        if len(_CHUNK_BATCHES) > 8:
+            _CHUNK_BATCHES.clear()
+        _CHUNK_BATCHES[key] = batch_function(shared.step.load(), shared.K, n, threads=shared.threads)
+    k = shared.layout["ei"]
+    final = _CHUNK_BATCHES[key](X0, shared.reference, run_noise(seeds, shared.K, k), cfgs)
+    return summarize(np.asarray(final).T, shared.layout, shared.K, shared.Ts, shared.saturation_time)
+
+
+def _digest(a: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(a, dtype=float).tobytes()).hexdigest()[:16]

@@ -199,7 +199,7 @@ class PortableFunction:
 
     Pickles as that text only. :meth:`load` rebuilds it once per process; with
     ``compile=True`` the worker generates its C and compiles it once into its own cache
-    folder (:func:`runtime.simulate.compile_function`: keyed by the source's hash, so
+    folder (:func:`runtime.casadi_tools.compile_c`: keyed by the source's hash, so
     processes sharing a folder compile once).
 
     Parameters
@@ -238,9 +238,9 @@ class PortableFunction:
 
                 f = ca.Function.deserialize(self.text)
                 if self.compile:
-                    from runtime.simulate import compile_function
+                    from runtime.casadi_tools import compile_c
 
-                    f, _ = compile_function(f, self.cache)
+                    f, _ = compile_c(f, self.cache)
                 _LOADED[key] = f
             return _LOADED[key]
 

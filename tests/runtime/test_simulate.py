@@ -360,16 +360,28 @@ def test_long_horizons_nest_the_mapaccum(loop):
     assert res.error_max[0, 0] == pytest.approx(np.hypot(py.extra["e"][:, 0], py.extra["e"][:, 1]).max(), rel=1e-12)
 
 
-def test_executor_runs_chunks(loop):
-    from concurrent.futures import ThreadPoolExecutor
+def _chunk_runs(i: int) -> Run:
+    """Runs that differ in plant, latency and noise, so a misplaced run would show."""
+    return Run(Kp=5.0, Kd=4.5, sigma=SIGMA * (i % 3), seed=(7, i), latency_steps=i % 4,
+               plant={"m1": 20.0 + i} if i % 2 else None)
 
-    T, K = 0.04, 30
-    runs = [Run(Kp=5.0, Kd=4.5, sigma=SIGMA, seed=i) for i in range(4)]
-    ref = _rest_reference(K, POSE)
-    a = loop.simulate(_start(POSE, 0.0), ref, runs, Ts=T)
-    with ThreadPoolExecutor(2) as ex:
-        b = loop.simulate(_start(POSE, 0.0), ref, runs, Ts=T, chunk=1, executor=ex)
-    np.testing.assert_array_equal(a.error_max, b.error_max)
+
+def test_chunks_equal_one_simulate_call_in_process_and_on_dask(loop, tmp_path):
+    from runtime.parallel import DaskExecutor, Parallel
+
+    T, K, n = 0.04, 30, 7
+    ref, q0 = _rest_reference(K, POSE), _start(POSE, 0.02)
+    a = loop.simulate(q0, ref, [_chunk_runs(i) for i in range(n)], Ts=T)
+    b = loop.simulate_chunks(q0, ref, _chunk_runs, n, Ts=T, chunk_size=3,
+                             parallel=Parallel(folder=tmp_path / "in", progress=False))
+    assert b.final is None and len(list((tmp_path / "in" / "runs").glob("chunk-*.npz"))) == 3
+    pytest.importorskip("distributed")
+    with Parallel(DaskExecutor(workers=2, dashboard=False, quiet=True), progress=False) as par:
+        c = loop.simulate_chunks(q0, ref, _chunk_runs, n, Ts=T, chunk_size=2, parallel=par)
+    for f in ("error_max", "rate_error_max", "constraint_max", "saturation_max", "saturated_fraction",
+              "left_workspace", "diverged"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)) and np.array_equal(getattr(a, f), getattr(c, f)), f
+    assert len(set(a.rate_error_max[:, 0])) == n  # every run differs: a misplaced one would show
 
 
 def test_nested_mapaccum_equals_flat(homer):

@@ -25,16 +25,18 @@ sets up the thesis' cases and reads the results. Choices not fixed by the thesis
 """
 
 from .report import run_report
-from .robustness import Combination, robustness_grid, robustness_rows, robustness_runs
+from .robustness import (Combination, robustness_grid, robustness_rows, robustness_run, robustness_runs,
+                         runs_per_combination)
 from .setup import ASSUMPTIONS, PARTS, HomerStudy
 from .tuning import growth_rate, oscillation_period, ultimate_gain
 
 __all__ = ["HomerStudy", "PARTS", "ASSUMPTIONS", "run_report", "Combination", "robustness_grid",
-           "robustness_rows", "robustness_runs", "growth_rate", "oscillation_period", "ultimate_gain"]
+           "robustness_rows", "robustness_run", "robustness_runs", "runs_per_combination", "growth_rate",
+           "oscillation_period", "ultimate_gain"]
 
 from pathlib import Path
 
-from runtime.studies import Study, register
+from runtime.studies import PARALLEL_OPTIONS, Study, register
 
 
 def demo() -> None:
@@ -43,4 +45,4 @@ def demo() -> None:
 
 
 register(Study("homer", "HOMER: closed-loop simulation study (thesis 001, Chapters IV-VII)", run_report,
-               parts=PARTS, demo=demo, order=20))
+               parts=PARTS, options=PARALLEL_OPTIONS, demo=demo, order=20))

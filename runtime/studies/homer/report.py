@@ -13,12 +13,15 @@ import numpy as np
 from runtime import trajectories as tr
 from runtime.closed_loop import Backend, Results, Run
 from runtime.control import ziegler_nichols
+from runtime.closed_loop import Run
+from runtime.parallel import Parallel
 
 from .robustness import (
     Combination,
     robustness_grid,
     robustness_rows,
-    robustness_runs,
+    robustness_run,
+    runs_per_combination,
 )
 from .setup import (
     ASSUMPTIONS,
@@ -40,8 +43,10 @@ from .tuning import (
 class _Builder:
     """Computes the report's parts, one method each."""
 
-    def __init__(self, study: HomerStudy, quick: bool, report, out: Path) -> None:
+    def __init__(self, study: HomerStudy, quick: bool, report, out: Path, par: Parallel | None = None,
+                 runs: int | None = None) -> None:
         self.st, self.quick, self.rep, self.out = study, quick, report, out
+        self.par, self.total_runs = par or Parallel(), runs
         self.timing: dict[str, Any] = {}
         self._pd: dict | None = None
 
@@ -69,19 +74,22 @@ class _Builder:
         """Figs. 5 and 6, the latency models, the drift checks and the timings."""
         st, T = self.st, 0.04
         combos, n = robustness_grid(self.quick)
+        n = runs_per_combination(self.total_runs, combos, n)
+        total = len(combos) * n
         traj = st.circle(st.value("robustness.circle_radius"), 1.0, T)
-        runs = robustness_runs(st, combos, n, T)
         t0 = time.perf_counter()
         st.loop.compiled_step()
         compile_s = time.perf_counter() - t0
-        res = st.simulate(traj, runs, T)
+        res = st.simulate_chunks(traj, lambda i: robustness_run(st, combos, n, i, T), total, T,
+                                 parallel=self.par, name="robustness")
         rows = robustness_rows(combos, n, res)
         self.rep.extra["robustness"] = rows
         self.timing.update(compile_s=round(compile_s, 3), compile_cached=st.loop.compile_info.get("cached"),
                            step_instructions=st.loop.compile_info.get("instructions"),
-                           robustness_runs=len(runs), robustness_s=round(res.seconds, 3),
-                           per_run_ms=round(1e3 * res.seconds / len(runs), 3), periods=len(traj.t))
-        self._python_timing(traj, runs[len(runs) // 2], T, res.seconds / len(runs))
+                           robustness_runs=total, robustness_s=round(res.seconds, 3),
+                           per_run_ms=round(1e3 * res.seconds / total, 3), periods=len(traj.t),
+                           executor=self.par.executor.description)
+        self._python_timing(traj, robustness_run(st, combos, n, total // 2, T), T, res.seconds / total)
         self._robustness_entries(rows)
         variants = self._latency_models(traj, T)
         self._fig5_6(rows)
@@ -119,7 +127,8 @@ class _Builder:
         n = 2 if self.quick else 20
         out = {}
         for model in ("stamped", "current_reference", "all_late"):
-            res = st.simulate(traj, robustness_runs(st, combos, n, T, latency_model=model, seed=1), T)
+            res = st.simulate_chunks(traj, lambda i: robustness_run(st, combos, n, i, T, model, seed=1),
+                                     len(combos) * n, T, parallel=self.par, name=f"latency_{model}")
             out[model] = robustness_rows(combos, n, res)
 
         def at(model: str, key: str, mass: float, noise: float = 2.0) -> float:
@@ -624,7 +633,8 @@ def _experiment_markdown(ex: dict) -> str:
 
 
 def run_report(out: Path, quick: bool = False, only: str | None = None, backend: Backend = "c",
-               cache: Path | str | None = None) -> object:
+               cache: Path | str | None = None, runs: int | None = None, workers: int | None = None,
+               scheduler: str | None = None, resume: bool = False) -> object:
     """Run the HOMER study and write ``out/report.md``, ``report.json`` and the figures.
 
     Parameters
@@ -637,6 +647,14 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, backend:
         One part of :data:`PARTS`.
     backend, cache
         Loop backend and compile cache (tests use ``'sx'``).
+    runs : int, optional
+        Robustness runs in total over its 30 combinations (a multiple of 30; default 100 per
+        combination, quick: 4).
+    workers, scheduler : optional
+        Run the Monte Carlo chunks on a Dask LocalCluster of ``workers`` processes or on the
+        scheduler at ``scheduler`` (:mod:`runtime.parallel`); the numbers do not depend on it.
+    resume : bool
+        Reuse the chunks an interrupted run left in ``out/.chunks``.
 
     Returns
     -------
@@ -651,12 +669,13 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, backend:
     rep = Report("homer", "HOMER: closed-loop simulation study (thesis 001, Chapters IV-VII)",
                  extra={"robustness": []})
     rep.variants_doc = VARIANTS_DOC
-    b = _Builder(HomerStudy(backend=backend, cache=cache), quick, rep, out)
     seconds = {}
-    for part in PARTS if only is None else (only,):
-        t0 = time.perf_counter()
-        getattr(b, part)()
-        seconds[part] = round(time.perf_counter() - t0, 3)
+    with Parallel.from_options(out / ".chunks", workers, scheduler, resume) as par:
+        b = _Builder(HomerStudy(backend=backend, cache=cache), quick, rep, out, par, runs)
+        for part in PARTS if only is None else (only,):
+            t0 = time.perf_counter()
+            getattr(b, part)()
+            seconds[part] = round(time.perf_counter() - t0, 3)
     rep.add_section("Assumptions", ASSUMPTIONS)
     if b.timing:
         rep.add_section("Timings", _timing_markdown(b.timing))
@@ -674,7 +693,7 @@ def _timing_markdown(t: dict) -> str:
         lines += [f"* compiled closed-loop period: {t['step_instructions']} SX instructions, C compiled in "
                   f"{t['compile_s']} s ({'from the cache' if t['compile_cached'] else 'gcc -O2'});",
                   f"* robustness study: {t['robustness_runs']} runs of {t['periods']} periods in {t['robustness_s']} s "
-                  f"({t['per_run_ms']} ms per run, mapaccum + map over 2 threads);",
+                  f"({t['per_run_ms']} ms per run, mapaccum + map; {t['executor']});",
                   f"* the same loop step by step in Python over the runtime's API: {t['python_per_run_s']} s per run "
                   f"(timed on {t['python_periods_timed']} periods, scaled), {t['python_3000_runs_h']} h for 3000 runs: "
                   f"{t['speedup']}x slower."]

@@ -30,17 +30,36 @@ def robustness_grid(quick: bool) -> tuple[list[Combination], int]:
     return combos, (4 if quick else 100)
 
 
+def robustness_run(study: HomerStudy, combos: Sequence[Combination], n_runs: int, index: int, Ts: float = 0.04,
+                   latency_model: str = "stamped", seed: int = 0) -> Run:
+    """Run ``index`` of the study: replicate ``index % n_runs`` of combination ``index // n_runs``.
+
+    Its noise seed ``(seed, combination, replicate)`` depends on nothing else, so a run is the
+    same whichever chunk or worker simulates it.
+    """
+    ic, i = divmod(int(index), int(n_runs))
+    if not 0 <= ic < len(combos):
+        raise IndexError(f"robustness_run: index {index} outside {len(combos)} combinations x {n_runs} runs")
+    c = combos[ic]
+    Kp, Kd = study.gains_table3(c.latency)
+    return Run(Kp=Kp, Kd=Kd, plant=study.scaled(c.mass), sigma=c.noise * study.sigma, seed=(seed, ic, i),
+               latency_steps=int(round(c.latency / Ts)), latency_model=latency_model)
+
+
 def robustness_runs(study: HomerStudy, combos: Sequence[Combination], n_runs: int, Ts: float = 0.04,
                     latency_model: str = "stamped", seed: int = 0) -> list[Run]:
-    """The runs of the robustness study, combination after combination."""
-    runs = []
-    for ic, c in enumerate(combos):
-        Kp, Kd = study.gains_table3(c.latency)
-        steps = int(round(c.latency / Ts))
-        for i in range(n_runs):
-            runs.append(Run(Kp=Kp, Kd=Kd, plant=study.scaled(c.mass), sigma=c.noise * study.sigma,
-                            seed=(seed, ic, i), latency_steps=steps, latency_model=latency_model))
-    return runs
+    """The runs of the robustness study, combination after combination (:func:`robustness_run`)."""
+    return [robustness_run(study, combos, n_runs, j, Ts, latency_model, seed) for j in range(len(combos) * n_runs)]
+
+
+def runs_per_combination(total: int | None, combos: Sequence[Combination], default: int) -> int:
+    """Runs per combination for ``--runs total`` over the table (``default`` when None)."""
+    if total is None:
+        return default
+    if int(total) != total or total < len(combos) or total % len(combos):
+        raise ValueError(f"--runs {total}: the robustness table has {len(combos)} combinations; "
+                         f"give a positive multiple of {len(combos)}")
+    return int(total) // len(combos)
 
 
 def robustness_rows(combos: Sequence[Combination], n_runs: int, res: Results) -> list[dict[str, Any]]:

@@ -153,6 +153,13 @@ class HomerStudy:
         T_end = tr.circle(radius, kwc, Ts=1.0, limits=LIMITS).info["t_end"]
         return tr.circle(radius, kwc, t=self.grid(horizon or T_end, Ts), limits=LIMITS)
 
+    def simulate_chunks(self, traj: tr.Trajectory, run_at, n_runs: int, Ts: float, *, parallel=None,
+                        name: str = "runs", workspace: float = WORKSPACE) -> Results:
+        """``run_at(0 .. n_runs - 1)`` on one reference in chunks (:meth:`ClosedLoop.simulate_chunks`)."""
+        return self.loop.simulate_chunks(self.start(traj), self.stack(traj), run_at, n_runs, Ts=Ts,
+                                         parallel=parallel, name=name, workspace=workspace,
+                                         saturation_time=SATURATION_TIME)
+
     def simulate(self, traj: tr.Trajectory | Sequence[tr.Trajectory], runs: Sequence[Run], Ts: float,
                  trace: bool = False, workspace: float = WORKSPACE) -> Results:
         """Runs on one reference (or one per run, same grid), from its start at rest."""
