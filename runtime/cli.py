@@ -12,7 +12,8 @@ import sys
 from importlib import resources
 from pathlib import Path
 
-from .studies import Option, available
+from .parallel import DaskMissing
+from .studies import Option, OptionError, available
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -44,6 +45,8 @@ def _report(args: argparse.Namespace) -> int:
     out = args.out or Path("reports") / args.model
     try:
         study.run_report(out=Path(out), quick=args.quick, only=args.only, **given)
+    except (OptionError, DaskMissing) as exc:
+        args.parser.error(str(exc))
     except KeyboardInterrupt:
         return 130
     return 0

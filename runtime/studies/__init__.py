@@ -45,6 +45,10 @@ class Option:
     metavar: str | None = None
 
 
+class OptionError(ValueError):
+    """A study option has a value the study cannot use (the CLI shows it as a usage error)."""
+
+
 PARALLEL_OPTIONS = (
     Option("runs", "total Monte Carlo runs over the study's table (split evenly over its cells)", int,
            metavar="N"),

@@ -366,3 +366,24 @@ def test_quick_report_end_to_end(tmp_path):
     assert ids["fig4_25.ts0_2.x"]["verdict_best"] == "reproduced"
     assert len(doc["figures"]) >= 15 and all((tmp_path / f["file"]).exists() for f in doc["figures"])
     assert rep.counts()["reproduced"] > 0.7 * len(rep.entries)
+
+
+def test_monte_carlo_chunks_equal_one_batch_and_any_executor(st):
+    from runtime.parallel import DaskExecutor, Parallel
+
+    mc = MonteCarlo(st, Case(encoders=True, Ts=0.2), jit=False)
+    c, n, T, b = [0.0, POS_S], 9, 40, 10
+    X, DU, _ = mc.simulate(c, n_runs=n, n_steps=T, seed=3)   # the same draws in one call
+    ref = MonteCarlo.statistics(X, b)
+    one = mc.run(c, n_runs=n, n_steps=T, burn_in=b, seed=3, chunk_size=4)
+    for key in ("std", "mean", "rms", "x_std_t"):
+        np.testing.assert_allclose(one[key], ref[key], rtol=1e-12, atol=1e-15)
+    assert np.array_equal(one["diverged"], ref["diverged"])
+    np.testing.assert_array_equal(one["x_traj"], X[L.IX["x"], :, :5])
+    u_rms = [np.sqrt(np.mean(DU[:, k][:, ref["keep"][k], b:] ** 2)) for k in range(2)]
+    np.testing.assert_allclose(one["u_rms"], u_rms, rtol=1e-12)
+    pytest.importorskip("distributed")
+    with Parallel(DaskExecutor(workers=2, dashboard=False, quiet=True), progress=False) as par:
+        two = mc.run(c, n_runs=n, n_steps=T, burn_in=b, seed=3, chunk_size=4, parallel=par)
+    for key in ("std", "mean", "rms", "x_std_t", "u_rms", "diverged", "x_traj"):
+        assert np.array_equal(one[key], two[key]), key

@@ -669,6 +669,7 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, backend:
     rep = Report("homer", "HOMER: closed-loop simulation study (thesis 001, Chapters IV-VII)",
                  extra={"robustness": []})
     rep.variants_doc = VARIANTS_DOC
+    runs_per_combination(runs, robustness_grid(quick)[0], 0)  # a bad --runs fails before any work
     seconds = {}
     with Parallel.from_options(out / ".chunks", workers, scheduler, resume) as par:
         b = _Builder(HomerStudy(backend=backend, cache=cache), quick, rep, out, par, runs)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from runtime.closed_loop import Results, Run
+from runtime.studies import OptionError
 
 from .setup import (
     HomerStudy,
@@ -57,7 +58,7 @@ def runs_per_combination(total: int | None, combos: Sequence[Combination], defau
     if total is None:
         return default
     if int(total) != total or total < len(combos) or total % len(combos):
-        raise ValueError(f"--runs {total}: the robustness table has {len(combos)} combinations; "
+        raise OptionError(f"--runs {total}: the robustness table has {len(combos)} combinations; "
                          f"give a positive multiple of {len(combos)}")
     return int(total) // len(combos)
 

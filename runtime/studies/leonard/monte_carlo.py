@@ -5,11 +5,14 @@ from __future__ import annotations
 import math
 import shutil
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from runtime.casadi_tools import make_function
+from runtime.parallel import Block, Parallel, PortableFunction, run_rng
 from runtime.plant import rk4
 
 from .navigation import (
@@ -198,29 +201,28 @@ class MonteCarlo:
         """``(z0 (10, runs), E (2+m, steps*runs), CFG (nc, runs)) -> (Z, U)`` in one call."""
         key = (int(n_steps), int(n_runs))
         if key not in self._rollouts:
-            jit = self.jit if self.jit != "auto" else (
-                key[0] * key[1] > self.JIT_ABOVE and shutil.which("gcc") is not None)
-            step = self.step_function(jit=bool(jit))
-            acc = step.mapaccum("acc", key[0])
-            z0 = ca.MX.sym("z0", 10)
-            E = ca.MX.sym("E", 2 + self.m, key[0])
-            cfg = ca.MX.sym("cfg", step.size1_in(2))
-            Z, U = acc(z0, E, ca.repmat(cfg, 1, key[0]))
-            one = ca.Function("run", [z0, E, cfg], [Z, U])
-            self._rollouts[key] = one.map(key[1])
+            jit = self._compiled(key[0] * key[1])
+            self._rollouts[key] = rollout_function(self.step_function(jit=bool(jit)), *key)
         return self._rollouts[key]
 
-    def draws(self, n_runs: int, n_steps: int, seed: int = 0, noise_scale: float = 1.0
-              ) -> np.ndarray:
+    def _compiled(self, periods: int) -> bool:
+        """Whether a rollout of ``periods`` periods in total runs compiled (``jit``)."""
+        if self.jit != "auto":
+            return bool(self.jit)
+        return periods > self.JIT_ABOVE and shutil.which("gcc") is not None
+
+    def draws(self, n_runs: int, n_steps: int, seed: int = 0, noise_scale: float = 1.0,
+              start: int = 0) -> np.ndarray:
         """Standard-normal draws ``(2 + m, n_steps * n_runs)`` times ``noise_scale``.
 
-        Rows ``[w (2); v (m)]``; run ``j`` owns columns ``j n_steps .. (j + 1) n_steps - 1``.
-        :meth:`simulate` uses exactly these for ``seed``.
+        Rows ``[w (2); v (m)]``; run ``j`` owns columns ``j n_steps .. (j + 1) n_steps - 1``,
+        drawn from its own stream ``runtime.parallel.run_rng(seed, start + j)``, so a run's
+        noise depends on its index only (not on how many runs are drawn with it).
+        :meth:`simulate` and :meth:`run` use exactly these for ``seed``.
         """
         if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
             raise ValueError(f"MonteCarlo: noise_scale must be finite and >= 0, got {noise_scale}")
-        rng = np.random.default_rng(seed)
-        return noise_scale * rng.standard_normal((2 + self.m, int(n_steps) * int(n_runs)))
+        return noise_scale * run_draws(range(int(start), int(start) + int(n_runs)), 2 + self.m, n_steps, seed)
 
     def simulate(self, c: Sequence[float], *, n_runs: int, n_steps: int, seed: int = 0,
                  s: float = POS_S, noise_scale: float = 1.0,
@@ -298,8 +300,16 @@ class MonteCarlo:
 
     def run(self, c: Sequence[float], *, n_runs: int = 200, n_steps: int = 600,
             burn_in: int = 100, seed: int = 0, s: float = POS_S,
-            noise_scale: float = 1.0) -> dict:
-        """Monte Carlo for each C in ``c``, all runs in one CasADi call.
+            noise_scale: float = 1.0, parallel: Parallel | None = None, name: str = "monte_carlo",
+            chunk_size: int = 50) -> dict:
+        """Monte Carlo for each C in ``c``, in chunks of runs (in process or on Dask).
+
+        Run ``k n_runs + j`` is run ``j`` at ``c[k]``; its noise is that index's stream
+        (:meth:`draws`). A chunk returns per-C partial sums (ensemble means and squared
+        deviations per period, combined in chunk order), so memory does not grow with the
+        number of runs and the numbers do not depend on the executor. What a worker gets:
+        the closed-loop period as a serialized CasADi function (compiled there once when the
+        rollout is long, see ``jit``), the packed configurations and the seed.
 
         Parameters
         ----------
@@ -308,12 +318,18 @@ class MonteCarlo:
         n_runs, n_steps, burn_in : int
             Runs per C, periods per run, first periods left out of the statistics.
         seed : int
-            Seed of the standard normal draws (:meth:`draws`).
+            Root seed of the standard normal draws (:meth:`draws`).
         s : float
             Antenna abscissa.
         noise_scale : float
             Multiplies every noise draw (1 = the thesis' levels); small values check the
             linearization against the Lyapunov covariance.
+        parallel : runtime.parallel.Parallel, optional
+            Executor, chunk folder and resume (default: in process, no progress bar).
+        name : str
+            Folder of the chunks under ``parallel.folder``.
+        chunk_size : int
+            Runs per chunk.
 
         Returns
         -------
@@ -328,18 +344,132 @@ class MonteCarlo:
                              f"got {n_runs}, {n_steps}, {burn_in}")
         if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
             raise ValueError(f"MonteCarlo.run: noise_scale must be finite and >= 0, got {noise_scale}")
-        X, DU, designs = self.simulate(c, n_runs=n_runs, n_steps=n_steps, seed=seed, s=s,
-                                       noise_scale=noise_scale)
-        out = self.statistics(X, burn_in)
-        keep = out.pop("keep")
-        u_rms = [np.sqrt(np.mean(DU[:, k][:, keep[k], burn_in:] ** 2)) if keep[k].any() else np.nan
-                 for k in range(len(designs))]
+        c = [float(v) for v in c]
+        packed = [self.config(ck, s) for ck in c]
+        total = len(c) * int(n_runs)
+        step = PortableFunction(self.step_function(), compile=self._compiled(total * int(n_steps)))
+        shared = McChunks(step, np.stack([q[0] for q in packed], axis=1), int(n_runs), int(n_steps),
+                          int(burn_in), 2 + self.m, seed, float(noise_scale), self.DIVERGED_PHI)
+        parallel = parallel or Parallel(progress=False)
+        res = parallel.run(name, mc_chunk, total, chunk_size=chunk_size, shared=shared,
+                           signature={"c": c, "s": s, "variant": self.variant.name, "case": repr(self.case),
+                                      "seed": seed, "noise_scale": noise_scale, "n_steps": n_steps,
+                                      "burn_in": burn_in, "limit": self.limit, "step": step.key},
+                           describe=lambda i: f"C = {c[i // n_runs]} m, run {i % n_runs}, seed {seed}",
+                           label=f"{name}: {total} runs")
+        out = combine_chunks(res.totals, len(c), int(n_runs), int(n_steps), int(burn_in))
         out.update({
-            "x_traj": X[IX["x"], :, :5, :], "u_rms": np.array(u_rms),
             "t": self.case.Ts * np.arange(1, n_steps + 1),
-            "c": np.array([float(v) for v in c]), "u0": [d["u0"] for d in designs],
+            "c": np.array(c), "u0": [d["u0"] for _, d in packed],
             "n_runs": n_runs, "n_steps": n_steps, "burn_in": burn_in, "n_sub": self.n_sub,
         })
         return out
 
 
+def rollout_function(step: ca.Function, n_steps: int, n_runs: int) -> ca.Function:
+    """``(z0 (10, runs), E (., steps*runs), CFG (nc, runs)) -> (Z, U)``: ``step`` rolled out and mapped."""
+    acc = step.mapaccum("acc", n_steps)
+    z0 = ca.MX.sym("z0", step.size1_in(0))
+    E = ca.MX.sym("E", step.size1_in(1), n_steps)
+    cfg = ca.MX.sym("cfg", step.size1_in(2))
+    Z, U = acc(z0, E, ca.repmat(cfg, 1, n_steps))
+    return ca.Function("run", [z0, E, cfg], [Z, U]).map(n_runs)
+
+
+def run_draws(indices, rows: int, n_steps: int, seed) -> np.ndarray:
+    """``(rows, n_steps len(indices))`` standard normals, run ``indices[j]``'s from its own stream."""
+    indices = list(indices)
+    E = np.empty((rows, int(n_steps) * len(indices)))
+    for j, i in enumerate(indices):
+        E[:, j * n_steps:(j + 1) * n_steps] = run_rng(seed, i).standard_normal((rows, n_steps))
+    return E
+
+
+@dataclass(frozen=True)
+class McChunks:
+    """What every worker gets once for :meth:`MonteCarlo.run`."""
+
+    step: Any               # PortableFunction of the closed-loop period
+    cfg: np.ndarray         # (n_cfg, n_c) packed configurations
+    n_runs: int             # runs per C
+    n_steps: int
+    burn_in: int
+    rows: int               # noise draws per period
+    seed: Any
+    noise_scale: float
+    diverged_phi: float
+
+
+_ROLLOUTS: dict[tuple, ca.Function] = {}
+
+
+def mc_chunk(shared: McChunks, chunk, payload=None) -> Block:
+    """One chunk of :meth:`MonteCarlo.run`: per-run kept flags, per-C partial sums.
+
+    Totals (one entry per C present in the chunk): ``k`` (C index), ``n`` kept runs, ``mean``
+    and ``m2`` (5, n_steps) ensemble mean and sum of squared deviations per period, ``sq``
+    (5,) sum of squares after the burn-in, ``u_sq`` sum of squared voltage corrections after
+    it; ``head`` / ``head_x``: indices and cross-track histories of the first five runs per C.
+    """
+    idx = chunk.indices
+    n, T, b = len(idx), shared.n_steps, shared.burn_in
+    key = (shared.step.key, T, n)
+    if key not in _ROLLOUTS:
+        if len(_ROLLOUTS) > 8:
+            _ROLLOUTS.clear()
+        _ROLLOUTS[key] = rollout_function(shared.step.load(), T, n)
+    k_of = idx // shared.n_runs
+    E = shared.noise_scale * run_draws(idx, shared.rows, T, shared.seed)
+    Z, U = _ROLLOUTS[key](np.zeros((10, n)), E, shared.cfg[:, k_of])
+    X = np.asarray(Z)[:5].reshape(5, n, T)
+    DU = np.asarray(U).reshape(2, n, T)
+    # NaN compares False, so a non-finite phi also fails the bound
+    keep = np.isfinite(X).all(axis=(0, 2)) & (np.abs(X[IX["phi"]]) <= shared.diverged_phi).all(axis=-1)
+    ks = np.unique(k_of)
+    tot = {"k": ks, "n": np.zeros(len(ks)), "mean": np.zeros((len(ks), 5, T)), "m2": np.zeros((len(ks), 5, T)),
+           "sq": np.zeros((len(ks), 5)), "u_sq": np.zeros(len(ks))}
+    for a, k in enumerate(ks):
+        sel = keep & (k_of == k)
+        if sel.any():
+            Xk = X[:, sel]
+            tot["n"][a] = sel.sum()
+            tot["mean"][a] = Xk.mean(axis=1)
+            tot["m2"][a] = ((Xk - tot["mean"][a][:, None]) ** 2).sum(axis=1)
+            tot["sq"][a] = (Xk[..., b:] ** 2).sum(axis=(1, 2))
+            tot["u_sq"][a] = (DU[:, sel, b:] ** 2).sum()
+    head = idx % shared.n_runs < 5
+    tot.update(head=idx[head], head_x=X[IX["x"], head])
+    return Block({"keep": keep}, tot)
+
+
+def combine_chunks(totals: list[dict], n_c: int, n_runs: int, n_steps: int, burn_in: int) -> dict:
+    """:meth:`MonteCarlo.statistics` from the chunks' partial sums (in chunk order: deterministic).
+
+    Ensemble means and squared deviations are merged pairwise (Chan et al.), as exact as a
+    two-pass computation over all runs.
+    """
+    n, mean, m2 = np.zeros(n_c), np.zeros((n_c, 5, n_steps)), np.zeros((n_c, 5, n_steps))
+    sq, u_sq = np.zeros((n_c, 5)), np.zeros(n_c)
+    x_traj = np.full((n_c, min(5, n_runs), n_steps), np.nan)
+    for t in totals:
+        for a, k in enumerate(t["k"]):
+            nb = t["n"][a]
+            if nb == 0:
+                continue
+            na, tot_n = n[k], n[k] + nb
+            delta = t["mean"][a] - mean[k]
+            mean[k] = mean[k] + delta * (nb / tot_n)
+            m2[k] = m2[k] + t["m2"][a] + delta**2 * (na * nb / tot_n)
+            n[k] = tot_n
+            sq[k] += t["sq"][a]
+            u_sq[k] += t["u_sq"][a]
+        for i, xs in zip(t["head"], t["head_x"]):
+            x_traj[i // n_runs, i % n_runs] = xs
+    kept = n_steps - burn_in
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var_t = np.where(n[:, None, None] > 0, m2, np.nan) / (n[:, None, None] - 1)
+        return {"std": np.sqrt(var_t[..., burn_in:].mean(axis=-1)),
+                "mean": np.where(n[:, None] > 0, mean[..., burn_in:].mean(axis=-1), np.nan),
+                "rms": np.sqrt(sq / (n[:, None] * kept)), "x_std_t": np.sqrt(var_t[:, IX["x"]]),
+                "diverged": (n_runs - n).astype(int), "u_rms": np.sqrt(u_sq / (n * 2 * kept)),
+                "x_traj": x_traj}

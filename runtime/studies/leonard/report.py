@@ -14,6 +14,7 @@ import scipy.optimize
 
 from runtime import ahp
 from runtime.parallel import Parallel
+from runtime.studies import OptionError
 
 from .monte_carlo import (
     MonteCarlo,
@@ -540,7 +541,8 @@ class _Builder:
         for v in (DEFAULT, DEFAULT.replace(estimator="current")):
             mc = MonteCarlo(st, case, v)
             t0 = time.perf_counter()
-            out[v.name] = mc.run(cs, n_runs=g.mc_runs, n_steps=g.mc_steps, burn_in=g.mc_burn)
+            out[v.name] = mc.run(cs, n_runs=g.mc_runs, n_steps=g.mc_steps, burn_in=g.mc_burn, parallel=self.par,
+                                 name=f"monte_carlo_{v.estimator}")
             out[v.name]["seconds"] = time.perf_counter() - t0
             lyap[v.name] = st.closed_loop(np.array(cs), case=case, variant=v).std
         self.entry("fig4_25.ts0_2.x", {n: float(np.max(r["std"][:, IX["x"]])) for n, r in out.items()},
@@ -627,7 +629,7 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, runs: in
     if runs is not None:
         cells = 2 * len(grids.mc_c)
         if runs < 2 * cells or runs % cells:
-            raise ValueError(f"--runs {runs}: the Monte Carlo table has {cells} cells (2 estimator forms x "
+            raise OptionError(f"--runs {runs}: the Monte Carlo table has {cells} cells (2 estimator forms x "
                              f"{len(grids.mc_c)} C positions); give a multiple of {cells}, at least {2 * cells}")
         grids = dataclasses.replace(grids, mc_runs=runs // cells)
     t_start = time.perf_counter()
