@@ -24,3 +24,13 @@ def leonard():
     import runtime
 
     return runtime.load("leonard")
+
+
+@pytest.fixture(scope="session")
+def dask_cluster():
+    """One Dask LocalCluster of two worker processes for the whole session (skipped without Dask)."""
+    pytest.importorskip("distributed")
+    from runtime.parallel import DaskExecutor
+
+    with DaskExecutor(workers=2, dashboard=False, quiet=True) as ex:
+        yield ex

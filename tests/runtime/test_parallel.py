@@ -140,11 +140,10 @@ def test_without_dask_the_options_say_what_to_install(monkeypatch):
 
 
 # ------------------------------------------------------------------------------ Dask
-@pytest.fixture(scope="module")
-def cluster2():
-    pytest.importorskip("distributed")
-    with par.DaskExecutor(workers=2, dashboard=False, quiet=True) as ex:
-        yield ex
+@pytest.fixture
+def cluster2(dask_cluster):
+    dask_cluster.client.wait_for_workers(2, timeout=60)
+    return dask_cluster
 
 
 def test_one_process_two_and_four_workers_are_bit_identical(cluster2, tmp_path):
@@ -177,7 +176,6 @@ def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
     on_killed = {int(c) for c, pid in starts if int(pid) == killed[0]}
     finished_elsewhere = {int(c) for c, pid in zip(out["index"][::5], out["pid"][::5]) if pid != killed[0]}
     assert on_killed & finished_elsewhere, "no chunk was running on the killed worker"
-    cluster2.client.wait_for_workers(2, timeout=30)
 
 
 def test_a_failing_run_on_a_worker_is_named(cluster2):

@@ -366,8 +366,8 @@ def _chunk_runs(i: int) -> Run:
                plant={"m1": 20.0 + i} if i % 2 else None)
 
 
-def test_chunks_equal_one_simulate_call_in_process_and_on_dask(loop, tmp_path):
-    from runtime.parallel import DaskExecutor, Parallel
+def test_chunks_equal_one_simulate_call_in_process_and_on_dask(loop, tmp_path, dask_cluster):
+    from runtime.parallel import Parallel
 
     T, K, n = 0.04, 30, 7
     ref, q0 = _rest_reference(K, POSE), _start(POSE, 0.02)
@@ -375,9 +375,8 @@ def test_chunks_equal_one_simulate_call_in_process_and_on_dask(loop, tmp_path):
     b = loop.simulate_chunks(q0, ref, _chunk_runs, n, Ts=T, chunk_size=3,
                              parallel=Parallel(folder=tmp_path / "in", progress=False))
     assert b.final is None and len(list((tmp_path / "in" / "runs").glob("chunk-*.npz"))) == 3
-    pytest.importorskip("distributed")
-    with Parallel(DaskExecutor(workers=2, dashboard=False, quiet=True), progress=False) as par:
-        c = loop.simulate_chunks(q0, ref, _chunk_runs, n, Ts=T, chunk_size=2, parallel=par)
+    c = loop.simulate_chunks(q0, ref, _chunk_runs, n, Ts=T, chunk_size=2,
+                             parallel=Parallel(dask_cluster, progress=False))
     for f in ("error_max", "rate_error_max", "constraint_max", "saturation_max", "saturated_fraction",
               "left_workspace", "diverged"):
         assert np.array_equal(getattr(a, f), getattr(b, f)) and np.array_equal(getattr(a, f), getattr(c, f)), f

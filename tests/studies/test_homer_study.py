@@ -134,3 +134,31 @@ def test_quick_report_end_to_end(tmp_path):
     assert {f["file"] for f in doc["figures"]} >= {"fig5.png", "fig6.png", "tuning.png", "fig20.png", "fig21.png"}
     drift = doc["meta"]["drift"]
     assert drift["closed_loop_constraint_max"] < 1e-9 and drift["coasting_energy_rel_drift"] < 1e-6
+
+
+def test_robustness_runs_by_index_and_the_total_over_the_table(study):
+    combos, _ = H.robustness_grid(quick=True)
+    runs = H.robustness_runs(study, combos, 3)
+    for i in (0, 4, 89):
+        a, b = H.robustness_run(study, combos, 3, i), runs[i]
+        assert (a.seed, a.plant, a.latency_steps, a.Kp) == (b.seed, b.plant, b.latency_steps, b.Kp)
+        assert np.array_equal(a.sigma, b.sigma)
+    assert runs[4].seed == (0, 1, 1) and runs[4].plant == study.scaled(combos[1].mass)
+    assert H.runs_per_combination(None, combos, 7) == 7 and H.runs_per_combination(60, combos, 7) == 2
+    for bad in (31, 0, 45):
+        with pytest.raises(ValueError, match="multiple of 30"):
+            H.runs_per_combination(bad, combos, 7)
+    with pytest.raises(IndexError):
+        H.robustness_run(study, combos, 3, 90)
+
+
+def test_robustness_chunks_on_two_workers_equal_the_in_process_table(study, dask_cluster):
+    from runtime.parallel import Parallel
+
+    T, n = 0.04, 2
+    combos = [H.Combination(lat, 2.0, m) for lat in (0.0, 0.24) for m in (0.8, 1.2)]
+    traj = study.circle(1.5, 1.0, T, horizon=1.0)
+    run_at = lambda i: H.robustness_run(study, combos, n, i, T)  # noqa: E731
+    ref = study.simulate(traj, [run_at(i) for i in range(len(combos) * n)], T)
+    far = study.simulate_chunks(traj, run_at, len(combos) * n, T, parallel=Parallel(dask_cluster, progress=False))
+    assert H.robustness_rows(combos, n, far) == H.robustness_rows(combos, n, ref)

@@ -368,8 +368,8 @@ def test_quick_report_end_to_end(tmp_path):
     assert rep.counts()["reproduced"] > 0.7 * len(rep.entries)
 
 
-def test_monte_carlo_chunks_equal_one_batch_and_any_executor(st):
-    from runtime.parallel import DaskExecutor, Parallel
+def test_monte_carlo_chunks_equal_one_batch_and_any_executor(st, dask_cluster):
+    from runtime.parallel import Parallel
 
     mc = MonteCarlo(st, Case(encoders=True, Ts=0.2), jit=False)
     c, n, T, b = [0.0, POS_S], 9, 40, 10
@@ -382,8 +382,23 @@ def test_monte_carlo_chunks_equal_one_batch_and_any_executor(st):
     np.testing.assert_array_equal(one["x_traj"], X[L.IX["x"], :, :5])
     u_rms = [np.sqrt(np.mean(DU[:, k][:, ref["keep"][k], b:] ** 2)) for k in range(2)]
     np.testing.assert_allclose(one["u_rms"], u_rms, rtol=1e-12)
-    pytest.importorskip("distributed")
-    with Parallel(DaskExecutor(workers=2, dashboard=False, quiet=True), progress=False) as par:
-        two = mc.run(c, n_runs=n, n_steps=T, burn_in=b, seed=3, chunk_size=4, parallel=par)
+    two = mc.run(c, n_runs=n, n_steps=T, burn_in=b, seed=3, chunk_size=4,
+                 parallel=Parallel(dask_cluster, progress=False))
     for key in ("std", "mean", "rms", "x_std_t", "u_rms", "diverged", "x_traj"):
         assert np.array_equal(one[key], two[key]), key
+
+
+def test_kalman_sweep_in_blocks_equals_one_batch_on_any_executor(st, dask_cluster, monkeypatch, tmp_path):
+    from runtime.parallel import Parallel
+    from runtime.studies.leonard import navigation
+
+    monkeypatch.setattr(navigation, "SWEEP_CHUNK", 20)
+    c, s = np.linspace(0.0, BODY, 9)[:, None], np.linspace(0.0, BODY, 7)[None, :]
+    case = Case(motor=False)
+    whole = st.kalman(c, s, case=case)
+    local = st.kalman(c, s, case=case, parallel=Parallel(folder=tmp_path, progress=False))
+    assert len(list(tmp_path.glob("kalman-*/chunk-*.npz"))) == 4   # 63 points in blocks of 20
+    np.testing.assert_allclose(local.std, whole.std, rtol=1e-12)
+    assert np.array_equal(local.failed, whole.failed)
+    far = st.kalman(c, s, case=case, parallel=Parallel(dask_cluster, progress=False))
+    assert np.array_equal(far.std, local.std) and np.array_equal(far.xdot, local.xdot)
