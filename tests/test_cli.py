@@ -81,3 +81,13 @@ def test_new_writes_a_skeleton_that_derives(tmp_path):
     assert F[0, 0] == pytest.approx(-c / m) and G[0, 0] == pytest.approx(1 / m)
     ss = interop.to_statespace(hover, outputs="H_S")
     assert ss.state_labels == ["x_d", "y_d", "theta_d", "x", "y", "theta"] and ss.input_labels == ["F", "tau"]
+
+
+def test_study_options_reach_only_the_studies_that_declare_them(tmp_path):
+    res = run("-m", "runtime", "report", "--help")
+    assert "--workers N" in res.stdout and "--scheduler ADDRESS" in res.stdout and "--resume" in res.stdout
+    res = run("-m", "runtime", "report", "mpc", "--workers", "2", "--out", str(tmp_path))
+    assert res.returncode == 2 and "--workers: not an option of mpc" in res.stderr
+    res = run("-m", "runtime", "report", "homer", "--only", "robustness", "--runs", "31", "--out", str(tmp_path))
+    assert res.returncode == 2 and "--runs 31: the robustness table has 30 combinations" in res.stderr
+    assert not (tmp_path / "report.json").exists()

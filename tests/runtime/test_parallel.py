@@ -187,3 +187,13 @@ def test_a_failing_run_on_a_worker_is_named(cluster2):
     with pytest.raises(par.ChunkFailed, match=r"run 12 \(runs 10\.\.19\) failed: ValueError"):
         par.run_chunks(tasks.walk, N, chunk_size=10, shared=tasks.shared(), prepare=prepare,
                        executor=cluster2, progress=False)
+
+
+def test_a_running_scheduler_by_address(cluster2, capsys):
+    address = cluster2.cluster.scheduler_address
+    with par.make_executor(scheduler=address) as ex:
+        assert ex.task_threads == 1
+        out = study(ex)
+    err = capsys.readouterr().err
+    assert f"Dask scheduler {address}; dashboard: " in err
+    assert all(np.array_equal(out[k], v) for k, v in study().items())
