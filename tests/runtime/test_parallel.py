@@ -106,6 +106,16 @@ def test_a_failing_run_is_named_with_its_input():
     assert "run 37 (runs 30..39)" in str(info.value) and "coefficient nan" in str(info.value)
 
 
+def test_a_run_whose_input_cannot_be_made_is_named():
+    def prepare(chunk):
+        if 23 in chunk.indices:
+            raise ValueError("negative noise level")
+        return tasks.prepare(chunk)
+
+    with pytest.raises(par.ChunkFailed, match=r"run 23 \(runs 20\.\.29\) failed: ValueError: negative noise"):
+        par.run_chunks(tasks.walk, N, chunk_size=10, shared=tasks.shared(), prepare=prepare, progress=False)
+
+
 def test_interrupted_study_resumes_from_the_chunks_on_disk(tmp_path):
     sig = {"study": "walk", "runs": N, "chunk": 7}
 
