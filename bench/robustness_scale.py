@@ -8,9 +8,11 @@ process runs the study exactly as ``python -m runtime report homer --only robust
 kept on disk) and reports:
 
 * wall time of the chunks (cluster start-up and compilation apart) and time per run;
-* the Dask overhead: time per run against the in-process time per run at the same run count
-  (every layout uses both cores: in process one CasADi map over two threads, ``dask1`` one
-  worker with two map threads, ``dask2`` two single-threaded workers);
+* CPU time per run of the chunks, driver and workers together: on a shared machine wall times
+  follow the load, CPU time much less so;
+* the Dask overhead: wall and CPU time per run against the in-process run at the same run
+  count (every layout uses both cores: in process one CasADi map over two threads, ``dask1``
+  one worker with two map threads, ``dask2`` two single-threaded workers);
 * peak resident memory of the driver and of the largest worker (flat in the run count when
   only the per-run outcomes are kept);
 * whether the robustness table equals the in-process one bit for bit.
@@ -44,6 +46,17 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _cluster_cpu_s(executor) -> float:
+    """CPU seconds of this process and, on a cluster, of every worker process."""
+    workers = executor.client.run(_cpu_s).values() if hasattr(executor, "client") else ()
+    return _cpu_s() + sum(workers)
+
+
 def one(runs: int, layout: str, chunk: int) -> dict:
     """One measurement in this process; a JSON-able dict."""
     from runtime.parallel import DaskExecutor, InProcess, Parallel
@@ -60,16 +73,18 @@ def one(runs: int, layout: str, chunk: int) -> dict:
     executor = InProcess() if workers is None else DaskExecutor(workers=workers, quiet=True, dashboard=False)
     startup = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp, Parallel(executor, folder=tmp, progress=False) as par:
+        cpu0 = _cluster_cpu_s(executor)
         res = st.loop.simulate_chunks(st.start(traj), st.stack(traj), lambda i: robustness_run(st, combos, n, i, T),
                                       runs, Ts=T, parallel=par, name="robustness", chunk_size=chunk,
                                       workspace=0.1, saturation_time=1.0)
+        cpu = _cluster_cpu_s(executor) - cpu0
         worker_mb = 0.0
         if workers is not None:
             peaks = executor.client.run(_peak_rss_mb)
             worker_mb = max(peaks.values())
     rows = robustness_rows(combos, n, res)
     digest = hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()[:16]
-    return {"runs": runs, "layout": layout, "seconds": res.seconds, "startup": startup,
+    return {"runs": runs, "layout": layout, "seconds": res.seconds, "cpu": cpu, "startup": startup,
             "driver_mb": _peak_rss_mb(), "worker_mb": worker_mb, "digest": digest,
             "diverged": sum(r["diverged"] for r in rows)}
 
@@ -86,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(one(args.runs[0], args.layouts[0], args.chunk)))
         return 0
 
-    print(f"{'runs':>7} {'layout':>8} {'chunks s':>9} {'ms/run':>7} {'vs process':>10} {'start s':>7} "
-          f"{'driver MB':>9} {'worker MB':>9}  table")
+    print(f"{'runs':>7} {'layout':>8} {'chunks s':>9} {'ms/run':>7} {'vs process':>10} {'CPU ms/run':>10} "
+          f"{'vs process':>10} {'start s':>7} {'driver MB':>9} {'worker MB':>9}  table")
     results = []
     for runs in args.runs:
         for layout in args.layouts:
@@ -103,10 +118,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _row(r: dict, done: list[dict]) -> str:
     base = next((b for b in done if b["runs"] == r["runs"] and b["layout"] == "process"), None)
-    per_run = 1e3 * r["seconds"] / r["runs"]
-    over = "" if base is None or r is base else f"{100 * (r['seconds'] / base['seconds'] - 1):+6.1f} %"
+    rel = lambda k: "" if base is None or r is base else f"{100 * (r[k] / base[k] - 1):+6.1f} %"  # noqa: E731
     same = "" if base is None or r is base else ("equal" if r["digest"] == base["digest"] else "DIFFERENT")
-    return (f"{r['runs']:>7} {r['layout']:>8} {r['seconds']:9.1f} {per_run:7.2f} {over:>10} {r['startup']:7.1f} "
+    return (f"{r['runs']:>7} {r['layout']:>8} {r['seconds']:9.1f} {1e3 * r['seconds'] / r['runs']:7.2f} "
+            f"{rel('seconds'):>10} {1e3 * r['cpu'] / r['runs']:10.2f} {rel('cpu'):>10} {r['startup']:7.1f} "
             f"{r['driver_mb']:9.0f} {r['worker_mb'] or float('nan'):9.0f}  {same}")
 
 

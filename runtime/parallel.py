@@ -431,40 +431,38 @@ class DaskExecutor:
         """``(chunk, values, error)`` per job, as they finish; ``window`` chunks in flight at most."""
         from distributed import as_completed
 
-        window = window or 2 * self.workers
         [shared_f] = self.client.scatter([shared], broadcast=True, hash=False)  # one object, not per key
         token = os.urandom(4).hex()
         pending: dict = {}
         jobs = iter(jobs)
-
-        def submit() -> bool:
-            job = next(jobs, None)
-            if job is None:
-                return False
-            chunk, payload = job
-            fut = self.client.submit(task, shared_f, chunk, payload, pure=False,
-                                     key=f"chunk-{chunk.start}-{chunk.stop}-{token}")
-            pending[fut.key] = chunk
-            ac.add(fut)
-            return True
-
         ac = as_completed([], with_results=False)
+
+        def top_up() -> None:
+            """Submit until ``window`` chunks (default two per worker thread now) are in flight."""
+            limit = window or 2 * self.workers
+            while len(pending) < limit:
+                job = next(jobs, None)
+                if job is None:
+                    return
+                chunk, payload = job
+                fut = self.client.submit(task, shared_f, chunk, payload, pure=False,
+                                         key=f"chunk-{chunk.start}-{chunk.stop}-{token}")
+                pending[fut.key] = (chunk, fut)
+                ac.add(fut)
+
         try:
-            for _ in range(window):
-                if not submit():
-                    break
+            top_up()
             for fut in ac:
-                chunk = pending.pop(fut.key)
-                if fut.status == "finished":
+                chunk, _ = pending.pop(fut.key)
+                try:
                     values, err = fut.result(), None
-                else:
-                    values, err = None, fut.exception()
+                except Exception as exc:  # the task's own error, or the cluster's (KilledWorker)
+                    values, err = None, exc
                 fut.release()
-                submit()
+                top_up()
                 yield chunk, values, err
         finally:
-            for key in list(pending):
-                self.client.cancel(key, force=True)
+            self.client.cancel([f for _, f in pending.values()], force=True)
             shared_f.release()
 
     def close(self) -> None:
