@@ -1,6 +1,8 @@
 """HOMER's closed loop (thesis 001, Chapters IV-VII) in simulation, beside the thesis' claims.
 
-Parts (``python -m runtime report homer [--quick] [--only PART]``):
+Parts (``python -m runtime report homer [--quick] [--only PART] [--runs N] [--workers N |
+--scheduler ADDRESS] [--resume]``; ``--runs`` is the robustness runs in total over the table,
+the Monte Carlo runs in chunks on :mod:`runtime.parallel`'s executor):
 
 =============== ================================================================================
 ``robustness``  Figs. 5 and 6: the 1.5 m circle (KWC 1, heading to the centre), true mass and
