@@ -394,10 +394,14 @@ class DaskExecutor:
         else:
             if int(workers) != workers or workers < 1:
                 raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
-            # a free port either way (the scheduler's HTTP server runs even without a dashboard)
-            self.cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                                        dashboard_address=":0",
-                                        scheduler_kwargs={"dashboard": dashboard and _has_bokeh()})
+            import dask
+
+            # a free port either way (the scheduler's HTTP server runs even without a dashboard); a
+            # task is one compiled call, so the workers' statistical Python profiler only costs CPU
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self.cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                                            dashboard_address=":0",
+                                            scheduler_kwargs={"dashboard": dashboard and _has_bokeh()})
             self.client = Client(self.cluster)
             self.description = f"Dask LocalCluster, {workers} worker process(es)"
         if not quiet:
