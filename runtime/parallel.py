@@ -50,6 +50,7 @@ __all__ = [
 ]
 
 DASK_HINT = "pip install 'eomc[dask]'"
+LOST_RETRIES = 3  # times a chunk is sent again when the worker holding its payload died
 Task = Callable[[Any, "Chunk", Any], Mapping[str, np.ndarray]]
 
 
@@ -374,9 +375,10 @@ class DaskExecutor:
 
     Notes
     -----
-    ``shared`` is scattered once to every worker; at most ``window`` chunks are in flight
-    (default: two per worker thread), so the driver prepares payloads as the study advances.
-    Dask reschedules the tasks of a worker that dies; a result arrives once per chunk.
+    ``shared`` is scattered once to every worker, each chunk's payload to one worker; at most
+    ``window`` chunks are in flight (default: two per worker thread), so the driver prepares
+    payloads as the study advances. Dask reschedules the tasks of a worker that dies; a chunk
+    whose payload died with it is sent again. A result arrives once per chunk.
     """
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, dashboard: bool = True,
@@ -437,9 +439,18 @@ class DaskExecutor:
 
         [shared_f] = self.client.scatter([shared], broadcast=True, hash=False)  # one object, not per key
         token = os.urandom(4).hex()
-        pending: dict = {}
+        pending: dict = {}  # key -> (chunk, payload, payload future, task future, attempt)
         jobs = iter(jobs)
         ac = as_completed([], with_results=False)
+
+        def submit(chunk: Chunk, payload: Any, attempt: int = 0) -> None:
+            # payloads go by scatter: passed inline, the scheduler process keeps every task's
+            # arguments (dask/distributed#8859) and the driver's memory grows with the chunks
+            [data] = self.client.scatter([payload], hash=False)
+            fut = self.client.submit(task, shared_f, chunk, data, pure=False,
+                                     key=f"chunk-{chunk.start}-{chunk.stop}-{token}-{attempt}")
+            pending[fut.key] = (chunk, payload, data, fut, attempt)
+            ac.add(fut)
 
         def top_up() -> None:
             """Submit until ``window`` chunks (default two per worker thread now) are in flight."""
@@ -448,25 +459,25 @@ class DaskExecutor:
                 job = next(jobs, None)
                 if job is None:
                     return
-                chunk, payload = job
-                fut = self.client.submit(task, shared_f, chunk, payload, pure=False,
-                                         key=f"chunk-{chunk.start}-{chunk.stop}-{token}")
-                pending[fut.key] = (chunk, fut)
-                ac.add(fut)
+                submit(*job)
 
         try:
             top_up()
             for fut in ac:
-                chunk, _ = pending.pop(fut.key)
+                chunk, payload, data, _, attempt = pending.pop(fut.key)
                 try:
                     values, err = fut.result(), None
                 except Exception as exc:  # the task's own error, or the cluster's (KilledWorker)
                     values, err = None, exc
                 fut.release()
+                data.release()
+                if err is not None and _is_lost_data(err) and attempt < LOST_RETRIES:
+                    submit(chunk, payload, attempt + 1)  # its payload died with a worker: send it again
+                    continue
                 top_up()
                 yield chunk, values, err
         finally:
-            self.client.cancel([f for _, f in pending.values()], force=True)
+            self.client.cancel([p[3] for p in pending.values()], force=True)
             shared_f.release()
 
     def close(self) -> None:
@@ -644,6 +655,11 @@ def _first_failing(attempt: Callable[[Chunk], Any], chunk: Chunk) -> int | None:
 
 def _is_worker_loss(err: BaseException) -> bool:
     return type(err).__name__ in ("KilledWorker", "CancelledError", "FutureCancelledError")
+
+
+def _is_lost_data(err: BaseException) -> bool:
+    """The task could not run because a worker holding its input died (not the task's fault)."""
+    return type(err).__name__ in ("CancelledError", "FutureCancelledError") or "lost" in str(err).lower()
 
 
 # =========================================================================== a study's settings
