@@ -53,7 +53,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -65,6 +65,9 @@ from runtime.model import GeneratedModel, ParamsLike
 from runtime.plant import ConstrainedPlant
 from runtime.validation import as_gain, as_samples, as_vector, positive
 from runtime.validation import period as check_period
+
+if TYPE_CHECKING:  # runtime.parallel is imported where chunks run
+    from runtime.parallel import Chunk, Parallel
 
 __all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES", "batch_function",
            "summarize", "loop_chunk", "LoopChunks", "run_noise"]
@@ -518,8 +521,9 @@ class ClosedLoop:
         Y = np.concatenate([o[1] for o in outs]) if trace else None
         return self._results(final, Y, K, Ts, saturation_time, seconds)
 
-    def simulate_chunks(self, q0, reference, run_at: Callable[[int], Run], n_runs: int, *, Ts: float,
-                        parallel=None, name: str = "runs", chunk_size: int = 250, nu0=None,
+    def simulate_chunks(self, q0: ArrayLike, reference: ArrayLike, run_at: Callable[[int], Run], n_runs: int, *,
+                        Ts: float, parallel: Parallel | None = None, name: str = "runs", chunk_size: int = 250,
+                        nu0: ArrayLike | None = None,
                         workspace: float = 0.5, saturation_time: float = 1.0,
                         signature: Mapping | None = None) -> Results:
         """``n_runs`` runs ``run_at(0) .. run_at(n_runs - 1)`` in chunks: in process or on Dask.
@@ -777,7 +781,7 @@ class LoopChunks:
 _CHUNK_BATCHES: dict[tuple, ca.Function] = {}
 
 
-def loop_chunk(shared: LoopChunks, chunk, payload: tuple) -> dict:
+def loop_chunk(shared: LoopChunks, chunk: Chunk, payload: tuple) -> dict:
     """One chunk of :meth:`ClosedLoop.simulate_chunks` (on a worker, or in process).
 
     ``payload = (X0 (n_x, n), CFG (n_cfg, n), seeds)``; returns the per-run outcomes.

@@ -37,11 +37,15 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 __all__ = [
     "Chunk", "Block", "ChunkResult", "StudyResult", "chunks", "merge", "run_seed", "run_rng", "PortableFunction",
@@ -51,7 +55,7 @@ __all__ = [
 
 DASK_HINT = "pip install 'eomc[dask]'"
 LOST_RETRIES = 3  # times a chunk is sent again when the worker holding its payload died
-Task = Callable[[Any, "Chunk", Any], Mapping[str, np.ndarray]]
+Task = Callable[[Any, "Chunk", Any], "Block | Mapping[str, np.ndarray]"]
 
 
 # =========================================================================== chunks and streams
@@ -122,7 +126,7 @@ class ChunkResult:
                                  f"expected {len(self.chunk)} rows (one per run)")
 
     @classmethod
-    def of(cls, chunk: Chunk, out: "Block | Mapping[str, Any]") -> "ChunkResult":
+    def of(cls, chunk: Chunk, out: Block | Mapping[str, Any]) -> ChunkResult:
         """From a task's return value."""
         if not isinstance(out, Block):
             out = Block(dict(out))
@@ -213,7 +217,7 @@ class PortableFunction:
         Compile cache folder on the worker (default: the runtime's cache folder there).
     """
 
-    def __init__(self, f, compile: bool = True, cache: str | None = None) -> None:
+    def __init__(self, f: ca.Function, compile: bool = True, cache: str | None = None) -> None:
         self.name = f.name()
         self.text = f.serialize()
         self.compile = bool(compile)
@@ -230,7 +234,7 @@ class PortableFunction:
     def __repr__(self) -> str:
         return f"PortableFunction({self.name!r}, {'C' if self.compile else 'VM'}, {len(self.text)} chars)"
 
-    def load(self):
+    def load(self) -> ca.Function:
         """The function, ready to call (built once per process)."""
         key = (self.key, self.compile, self.cache)
         with _LOAD_LOCK:
@@ -288,7 +292,8 @@ class ChunkStore:
         import io
 
         buf = io.BytesIO()
-        np.savez(buf, **{f"rows.{k}": v for k, v in result.rows.items()},
+        # allow_pickle is the default, named so that the type checker matches no array to it
+        np.savez(buf, allow_pickle=True, **{f"rows.{k}": v for k, v in result.rows.items()},
                  **{f"totals.{k}": v for k, v in result.totals.items()})
         _atomic_write(self._path(result.chunk), buf.getvalue())
 
@@ -299,7 +304,7 @@ class ChunkStore:
             p = self._path(c)
             if p.exists():
                 with np.load(p) as z:
-                    part = {"rows": {}, "totals": {}}
+                    part: dict[str, dict[str, np.ndarray]] = {"rows": {}, "totals": {}}
                     for k in z.files:
                         kind, name = k.split(".", 1)
                         part[kind][name] = z[k]
@@ -394,6 +399,7 @@ class DaskExecutor:
             self.client = Client(scheduler)
             self.description = f"Dask scheduler {scheduler}"
         else:
+            assert workers is not None  # exactly one of workers and scheduler (checked above)
             if int(workers) != workers or workers < 1:
                 raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
             import dask
@@ -504,7 +510,8 @@ def _accepts_n_workers(client) -> bool:
     return "n_workers" in inspect.signature(client.scheduler_info).parameters
 
 
-def make_executor(workers: int | None = None, scheduler: str | None = None, quiet: bool = False):
+def make_executor(workers: int | None = None, scheduler: str | None = None,
+                  quiet: bool = False) -> InProcess | DaskExecutor:
     """The executor the options ask for: in process (neither), a LocalCluster or a scheduler.
 
     Raises
@@ -532,7 +539,8 @@ class ChunkFailed(RuntimeError):
 
 def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
                prepare: Callable[[Chunk], Any] | None = None, describe: Callable[[int], str] | None = None,
-               executor=None, store: ChunkStore | None = None, progress: bool = True,
+               executor: InProcess | DaskExecutor | None = None, store: ChunkStore | None = None,
+               progress: bool = True,
                label: str = "chunks", unit: str = "runs",
                on_result: Callable[[ChunkResult], None] | None = None) -> StudyResult:
     """Compute every chunk of a study: per-run rows in run-index order, totals in chunk order.
@@ -678,15 +686,15 @@ class Parallel:
         Show the progress bar.
     """
 
-    def __init__(self, executor=None, folder: Path | str | None = None, resume: bool = False,
-                 progress: bool = True) -> None:
+    def __init__(self, executor: InProcess | DaskExecutor | None = None, folder: Path | str | None = None,
+                 resume: bool = False, progress: bool = True) -> None:
         self.executor = executor or InProcess()
         self.folder = None if folder is None else Path(folder)
         self.resume, self.progress = bool(resume), bool(progress)
 
     @classmethod
     def from_options(cls, folder: Path | str | None = None, workers: int | None = None,
-                     scheduler: str | None = None, resume: bool = False, progress: bool = True) -> "Parallel":
+                     scheduler: str | None = None, resume: bool = False, progress: bool = True) -> Parallel:
         """From the CLI options (``--workers``, ``--scheduler``, ``--resume``)."""
         return cls(make_executor(workers, scheduler), folder, resume, progress)
 
@@ -711,7 +719,7 @@ class Parallel:
     def close(self) -> None:
         self.executor.close()
 
-    def __enter__(self) -> "Parallel":
+    def __enter__(self) -> Parallel:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -19,7 +19,13 @@ from typing import Any, Protocol
 
 
 class RunReport(Protocol):
-    def __call__(self, out: Path, quick: bool = False, only: str | None = None, **options: Any) -> object: ...
+    """A study's ``run_report(out, quick=False, only=None)``.
+
+    The options a study declares (:class:`Option`) are further keyword parameters of its own;
+    the CLI passes only those, so the protocol requires none.
+    """
+
+    def __call__(self, out: Path, quick: bool = False, only: str | None = None) -> object: ...
 
 
 @dataclass(frozen=True)
@@ -73,7 +79,7 @@ class Study:
         One line for ``--help``.
     run_report : callable
         ``run_report(out, quick=False, only=None, **options)`` writes ``report.md``,
-        ``report.json`` and figures.
+        ``report.json`` and figures (``options``: the keywords of :attr:`options`).
     parts : tuple of str
         Values accepted by ``--only``.
     options : tuple of Option

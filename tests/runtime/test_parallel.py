@@ -118,8 +118,9 @@ def test_a_run_whose_input_cannot_be_made_is_named():
 
 def test_interrupted_study_resumes_from_the_chunks_on_disk(tmp_path):
     sig = {"study": "walk", "runs": N, "chunk": 7}
+    seen = []
 
-    def stop_after_two(res, seen=[]):
+    def stop_after_two(res):
         seen.append(res)
         if len(seen) == 2:
             raise KeyboardInterrupt

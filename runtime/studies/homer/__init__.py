@@ -27,8 +27,14 @@ sets up the thesis' cases and reads the results. Choices not fixed by the thesis
 """
 
 from .report import run_report
-from .robustness import (Combination, robustness_grid, robustness_rows, robustness_run, robustness_runs,
-                         runs_per_combination)
+from .robustness import (
+    Combination,
+    robustness_grid,
+    robustness_rows,
+    robustness_run,
+    robustness_runs,
+    runs_per_combination,
+)
 from .setup import ASSUMPTIONS, PARTS, HomerStudy
 from .tuning import growth_rate, oscillation_period, ultimate_gain
 

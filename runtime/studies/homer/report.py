@@ -13,7 +13,6 @@ import numpy as np
 from runtime import trajectories as tr
 from runtime.closed_loop import Backend, Results, Run
 from runtime.control import ziegler_nichols
-from runtime.closed_loop import Run
 from runtime.parallel import Parallel
 
 from .robustness import (
@@ -127,8 +126,10 @@ class _Builder:
         n = 2 if self.quick else 20
         out = {}
         for model in ("stamped", "current_reference", "all_late"):
-            res = st.simulate_chunks(traj, lambda i: robustness_run(st, combos, n, i, T, model, seed=1),
-                                     len(combos) * n, T, parallel=self.par, name=f"latency_{model}")
+            def run_at(i: int, model: str = model) -> Run:
+                return robustness_run(st, combos, n, i, T, model, seed=1)
+
+            res = st.simulate_chunks(traj, run_at, len(combos) * n, T, parallel=self.par, name=f"latency_{model}")
             out[model] = robustness_rows(combos, n, res)
 
         def at(model: str, key: str, mass: float, noise: float = 2.0) -> float:

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from runtime import trajectories as tr
 from runtime.closed_loop import Backend, ClosedLoop, Results, Run
 from runtime.model import GeneratedModel, load
+
+if TYPE_CHECKING:
+    from runtime.parallel import Parallel
 
 THESIS_FILE = Path(__file__).resolve().parent / "thesis.json"
 PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf")
@@ -153,8 +156,9 @@ class HomerStudy:
         T_end = tr.circle(radius, kwc, Ts=1.0, limits=LIMITS).info["t_end"]
         return tr.circle(radius, kwc, t=self.grid(horizon or T_end, Ts), limits=LIMITS)
 
-    def simulate_chunks(self, traj: tr.Trajectory, run_at, n_runs: int, Ts: float, *, parallel=None,
-                        name: str = "runs", workspace: float = WORKSPACE) -> Results:
+    def simulate_chunks(self, traj: tr.Trajectory, run_at: Callable[[int], Run], n_runs: int, Ts: float, *,
+                        parallel: Parallel | None = None, name: str = "runs",
+                        workspace: float = WORKSPACE) -> Results:
         """``run_at(0 .. n_runs - 1)`` on one reference in chunks (:meth:`ClosedLoop.simulate_chunks`)."""
         return self.loop.simulate_chunks(self.start(traj), self.stack(traj), run_at, n_runs, Ts=Ts,
                                          parallel=parallel, name=name, workspace=workspace,

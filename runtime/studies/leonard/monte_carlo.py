@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 
 from runtime.casadi_tools import make_function
-from runtime.parallel import Block, Parallel, PortableFunction, run_rng
+from runtime.parallel import Block, Chunk, Parallel, PortableFunction, run_rng
 from runtime.plant import rk4
 
 from .navigation import (
@@ -376,7 +376,7 @@ def rollout_function(step: ca.Function, n_steps: int, n_runs: int) -> ca.Functio
     return ca.Function("run", [z0, E, cfg], [Z, U]).map(n_runs)
 
 
-def run_draws(indices, rows: int, n_steps: int, seed) -> np.ndarray:
+def run_draws(indices: Iterable[int], rows: int, n_steps: int, seed: int | Sequence[int]) -> np.ndarray:
     """``(rows, n_steps len(indices))`` standard normals, run ``indices[j]``'s from its own stream."""
     indices = list(indices)
     E = np.empty((rows, int(n_steps) * len(indices)))
@@ -403,7 +403,7 @@ class McChunks:
 _ROLLOUTS: dict[tuple, ca.Function] = {}
 
 
-def mc_chunk(shared: McChunks, chunk, payload=None) -> Block:
+def mc_chunk(shared: McChunks, chunk: Chunk, payload: None = None) -> Block:
     """One chunk of :meth:`MonteCarlo.run`: per-run kept flags, per-C partial sums.
 
     Totals (one entry per C present in the chunk): ``k`` (C index), ``n`` kept runs, ``mean``

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -18,6 +18,9 @@ from runtime.estimation import (
     steady_state_kalman_batch,
 )
 from runtime.model import GeneratedModel, load
+
+if TYPE_CHECKING:
+    from runtime.parallel import Chunk
 
 from .setup import (
     AZIMUTH,
@@ -36,7 +39,6 @@ from .setup import (
     Sweep,
     Variant,
 )
-
 
 SWEEP_CHUNK = 2048   # grid points per block of a parallel Kalman sweep
 
@@ -318,7 +320,7 @@ class Leonard:
 _STUDIES: dict[str, Leonard] = {}
 
 
-def kalman_block(shared: tuple, chunk, P: np.ndarray) -> dict:
+def kalman_block(shared: tuple, chunk: Chunk, P: np.ndarray) -> dict:
     """One block of a Kalman sweep on a worker: ``shared = (model name, case, variant, want)``.
 
     The worker loads the generated model by name (once per process) and gets the block's
