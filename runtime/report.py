@@ -3,39 +3,50 @@
 A study fills a :class:`Report` with :class:`Entry` objects (one number the thesis states,
 our value for each interpretation variant), figures (matplotlib, Agg, no pyplot state) and
 free text, then calls :meth:`Report.write`, which produces ``report.md``, ``report.json``
-and the PNG files in one folder.  Nothing here knows about a particular model.
+and the PNG files in one folder.  Nothing here knows about a particular model;
+:class:`ReportBuilder` is the part every study's builder shares.
 
-Verdict rule (:func:`judge`, stated in every report):
+Verdict rules (:data:`VERDICT_RULE`, stated at the top of every report):
 
+* **one interpretation per computation.** Where the thesis leaves a modelling choice open, a
+  number carries one value per variant. The study declares each computation (one loop, one
+  filter, one table) with :class:`Computation`: the variant every number from it is scored
+  under and how that variant was chosen. Other variants are shown beside it, never scored;
 * relation ``=`` (value as printed): **reproduced** when ``|ours - thesis| <= 5 %`` of the
-  thesis value or within half a unit of its last printed digit; **differs** otherwise;
+  thesis value or within half a unit of its last printed digit, read from the printed text
+  (``"0.200"`` gives 0.0005, not 0.05); **differs** otherwise;
 * relation ``~`` ("about"): the same with 10 %;
 * relations ``<``, ``<=``, ``>``, ``>=`` (a bound the thesis claims): **reproduced** when ours
   satisfies the bound, **differs** otherwise;
 * **not reproducible**: set by the study, with a one-line reason, when the thesis' own numbers
-  are inconsistent or the inputs needed are not in the thesis.
+  are inconsistent or the inputs needed are not in the thesis;
+* **fitted**: a computation whose variant was chosen by fitting some of the thesis' numbers
+  names them; their reproductions count as "reproduced (fitted)", not as independent ones;
+* **checks** are not reproductions: a comparison with one of our own baselines (a "baseline"
+  column, never "thesis") or a bound that holds by construction. They hold or fail and are
+  counted apart.
 
 A study may also set a verdict and reason itself for a qualitative claim (thesis value
-``None``).  The *best* variant of a group of entries (default: the id's first component, e.g.
-``table4_1``) is the one under which the rule reproduces most of the group's entries (forced
-verdicts left out), ties broken by the smaller root-mean-square ``log(ours / thesis)`` over
-its ``=`` and ``~`` entries, then by the default.  One variant per group, so a table is never
-assembled cell by cell from different readings.
+``None``).  The summary counts: reproduced (independent), reproduced (fitted), differs, not
+reproducible; and the checks that hold and fail.
 
 The JSON layout::
 
-    {"model": ..., "title": ..., "verdict_rule": ..., "entries": [{"id", "thesis", "values":
-     {variant: number}, "default", "best", "verdict", "verdict_best", "rel_diff",
-     "rel_diff_best", "relation", "unit", "where", "reason", "note", "group"}], "figures":
-     [{"file", "caption"}], "sections": [...], "meta": {...}}
+    {"model": ..., "title": ..., "verdict_rule": ..., "counts": {...}, "check_counts": {...},
+     "computations": [{"name", "variant", "why", "fitted"}],
+     "entries": [{"id", "kind", "thesis", "printed", "baseline", "values", "default",
+     "computation", "fitted", "verdict", "rel_diff", "relation", "unit", "where", "reason",
+     "note", "group"}], "figures": [{"file", "caption"}], "sections": [...], "meta": {...}}
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+import time
 from dataclasses import dataclass, field
+from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
@@ -43,35 +54,68 @@ import numpy as np
 from matplotlib.figure import Figure
 
 __all__ = [
-    "VERDICTS", "VERDICT_RULE", "Entry", "Report", "judge", "rel_diff", "half_unit",
-    "new_figure", "load_thesis",
+    "VERDICTS", "COUNTS", "VERDICT_RULE", "Computation", "Entry", "Report", "ReportBuilder",
+    "judge", "rel_diff", "half_unit", "printed_tolerance", "new_figure", "load_thesis",
 ]
 
 REPRODUCED, DIFFERS, NOT_REPRODUCIBLE = "reproduced", "differs", "not reproducible"
 VERDICTS = (REPRODUCED, DIFFERS, NOT_REPRODUCIBLE)
+INDEPENDENT, FITTED = "reproduced (independent)", "reproduced (fitted)"
+COUNTS = (INDEPENDENT, FITTED, DIFFERS, NOT_REPRODUCIBLE)
+HOLDS, FAILS = "holds", "fails"
+KINDS = ("thesis", "check")
 RELATIONS = ("=", "~", "<", "<=", ">", ">=")
 RTOL = {"=": 0.05, "~": 0.10}
 VERDICT_RULE = (
-    "reproduced: relation '=' within 5 % of the thesis value or half a unit of its last printed "
-    "digit; '~' (about) within 10 % or half a unit; '<', '>' bounds satisfied. differs: "
-    "otherwise. not reproducible: the thesis' own numbers are inconsistent or its inputs are "
-    "missing (reason given). Best variant: one per group (table), the one the rule reproduces "
-    "most entries with, ties broken by the smaller RMS log(ours/thesis), then the default.")
+    "One interpretation per computation: each loop, filter or table is scored under the one "
+    "variant the study declares for it (listed with how it was chosen); other variants are "
+    "shown, never scored. reproduced: relation '=' within 5 % of the thesis value or half a "
+    "unit of its last printed digit (from the printed text); '~' (about) within 10 % or half a "
+    "unit; '<', '>' bounds satisfied. differs: otherwise. not reproducible: the thesis' own "
+    "numbers are inconsistent or its inputs are missing (reason given). A reproduction of a "
+    "number the declared variant was chosen by fitting counts as 'reproduced (fitted)', not "
+    "as independent. Checks (our own baselines, bounds that hold by construction) are not "
+    "reproductions: they hold or fail and are counted apart.")
 
 
 # --------------------------------------------------------------------------- verdicts
-def half_unit(value: float) -> float:
-    """Half a unit of the last printed digit of ``value`` (from its shortest repr).
+def half_unit(printed: str) -> float:
+    """Half a unit of the last digit of a number as printed.
 
-    ``0.0305 -> 5e-5``, ``0.02 -> 0.005``, ``3.0 -> 0.05``, ``25 -> 0.5``.
+    ``"0.0305" -> 5e-5``, ``"0.200" -> 5e-4``, ``"3.0" -> 0.05``, ``"25" -> 0.5``,
+    ``"1.2e-3" -> 5e-5``.
     """
-    text = repr(float(value))
-    if "e" in text or "E" in text:
-        mant, exp = text.lower().split("e")
-        decimals = (len(mant.split(".")[1]) if "." in mant else 0) - int(exp)
-    else:
-        decimals = len(text.split(".")[1]) if "." in text else 0
-    return 0.5 * 10.0 ** (-decimals)
+    if not isinstance(printed, str):
+        raise TypeError(f"half_unit: give the printed text, not {type(printed).__name__} "
+                        f"{printed!r} (a float has lost its trailing zeros)")
+    try:
+        exponent = Decimal(printed.strip()).as_tuple().exponent
+    except InvalidOperation:
+        raise ValueError(f"half_unit: {printed!r} is not a printed number") from None
+    if not isinstance(exponent, int):
+        raise ValueError(f"half_unit: {printed!r} is not a finite number")
+    return 0.5 * 10.0 ** exponent
+
+
+def printed_tolerance(printed: str, value: float) -> float:
+    """Half a unit of the last printed digit, in the unit of ``value``.
+
+    The thesis may print a number in another unit (``"0.3000"`` mm for ``value = 3e-4`` m);
+    the scale is ``value / float(printed)`` (1 when the printed number is zero). A number
+    stated in words has no printed digit: 0.
+    """
+    if not _is_number(printed):
+        return 0.0  # stated in words ("one-third", "ten times"): no printed digit to round to
+    shown = float(printed)
+    scale = 1.0 if shown == 0.0 else abs(value / shown)
+    return half_unit(printed) * scale
+
+
+def _is_number(text: str) -> bool:
+    try:
+        return Decimal(text.strip()).is_finite()
+    except InvalidOperation:
+        return False
 
 
 def rel_diff(ours: float | None, thesis: float | None) -> float | None:
@@ -84,7 +128,8 @@ def rel_diff(ours: float | None, thesis: float | None) -> float | None:
 
 
 def judge(thesis: float | None, ours: float | None, relation: str = "=",
-          rtol: float | None = None, atol: float | None = None) -> tuple[str, str]:
+          rtol: float | None = None, atol: float | None = None,
+          printed: str | None = None) -> tuple[str, str]:
     """Verdict and a one-line reason for one number (module docstring).
 
     Parameters
@@ -97,7 +142,9 @@ def judge(thesis: float | None, ours: float | None, relation: str = "=",
     rtol : float, optional
         Relative tolerance (default 5 % for ``=``, 10 % for ``~``).
     atol : float, optional
-        Absolute tolerance (default half a unit of the thesis' last printed digit).
+        Absolute tolerance (default half a unit of the last digit of ``printed``; 0 without it).
+    printed : str, optional
+        The thesis' number as printed.
 
     Returns
     -------
@@ -114,19 +161,52 @@ def judge(thesis: float | None, ours: float | None, relation: str = "=",
               ">=": ours >= thesis}[relation]
         return (REPRODUCED if ok else DIFFERS), f"bound {relation} {thesis:g} {'holds' if ok else 'violated'}"
     rtol = RTOL[relation] if rtol is None else rtol
-    atol = half_unit(thesis) if atol is None else atol
+    if atol is None:
+        atol = printed_tolerance(printed, thesis) if printed is not None else 0.0
     diff = abs(ours - thesis)
-    if diff <= atol:
+    if atol > 0.0 and diff <= atol:
         return REPRODUCED, f"within the printed precision (+-{atol:g})"
     if thesis != 0.0 and diff <= rtol * abs(thesis):
         return REPRODUCED, f"within {rtol:.0%}"
     return DIFFERS, f"off by {100 * (ours - thesis) / abs(thesis):+.1f} %" if thesis else "differs"
 
 
+# --------------------------------------------------------------------------- computations
+@dataclass(frozen=True)
+class Computation:
+    """One computation of a study and the variant all its numbers are scored under.
+
+    Attributes
+    ----------
+    name : str
+        Short name (``lqg_loop``); entries refer to it.
+    variant : str
+        The declared variant.
+    why : str
+        How it was chosen (the thesis text, a tool's convention, or the numbers it was fitted to).
+    fitted : tuple of str
+        Ids, or id prefixes ending in ``.``, of the thesis numbers the variant was chosen by
+        fitting; their reproductions are not independent.
+    """
+
+    name: str
+    variant: str
+    why: str
+    fitted: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.variant or not self.why.strip():
+            raise ValueError(f"Computation {self.name!r}: name, variant and why are required")
+
+    def fits(self, entry_id: str) -> bool:
+        """Whether the variant was chosen by fitting this number."""
+        return any(entry_id == f or (f.endswith(".") and entry_id.startswith(f)) for f in self.fitted)
+
+
 # --------------------------------------------------------------------------- entries
 @dataclass
 class Entry:
-    """One thesis number beside ours.
+    """One thesis number (or one check) beside ours.
 
     Attributes
     ----------
@@ -135,15 +215,26 @@ class Entry:
     values : dict
         Variant name -> our value (None when not computed).
     default : str
-        The variant the study defaults to; must be a key of ``values``.
+        The scored variant: the declared variant of ``computation``; a key of ``values``.
     thesis : float or None
-        The thesis' value (None for a qualitative claim; then ``verdict`` is required).
+        The thesis' value (None for a qualitative claim, then ``verdict`` is required, and for
+        a check).
+    printed : str, optional
+        The thesis' number as printed (required for ``=`` and ``~``): its last digit sets the
+        printed precision.
     relation : str
         ``=``, ``~``, ``<``, ``<=``, ``>``, ``>=``.
+    kind : {'thesis', 'check'}
+        A check compares with ``baseline`` (one of our own results, or a bound that holds by
+        construction) and is not a reproduction.
+    baseline : float, optional
+        The value a check compares with.
+    computation : str
+        Name of the declared :class:`Computation` (required when ``values`` has several variants).
     unit, where, note : str
-        Unit, location in the thesis, free remark.
+        Unit, location in the thesis (or what the baseline is), free remark.
     group : str
-        Group for the best-variant choice (default: first id component).
+        Table the entry is listed in (default: first id component).
     verdict, reason : str, optional
         A forced verdict (``not reproducible``, or a qualitative check) and its reason.
     rtol, atol : float, optional
@@ -163,9 +254,11 @@ class Entry:
     reason: str = ""
     rtol: float | None = None
     atol: float | None = None
-    best: str | None = None
-    verdict_best: str | None = None
-    reason_best: str = ""
+    printed: str | None = None
+    kind: str = "thesis"
+    baseline: float | None = None
+    computation: str = ""
+    fitted: bool = False
     auto_note: str = field(default="", init=False)
     _judged: bool = field(default=False, init=False, repr=False)
 
@@ -174,63 +267,92 @@ class Entry:
             raise ValueError(f"Entry {self.id!r}: default variant {self.default!r} not in values")
         if self.relation not in RELATIONS:
             raise ValueError(f"Entry {self.id!r}: relation must be one of {RELATIONS}")
+        if self.kind not in KINDS:
+            raise ValueError(f"Entry {self.id!r}: kind must be one of {KINDS}")
+        if self.kind == "check":
+            self._check_fields()
+        else:
+            self._thesis_fields()
+        self.values = {k: _clean(v) for k, v in self.values.items()}
+        self.group = self.group or self.id.split(".")[0]
+
+    def _check_fields(self) -> None:
+        if self.thesis is not None:
+            raise ValueError(f"Entry {self.id!r}: a check compares with a baseline, not a thesis value")
+        if self.baseline is None and self.verdict is None:
+            raise ValueError(f"Entry {self.id!r}: a check needs a baseline (or a verdict)")
+        if self.verdict is not None and self.verdict not in (HOLDS, FAILS):
+            raise ValueError(f"Entry {self.id!r}: a check's verdict must be {HOLDS!r} or {FAILS!r}")
+
+    def _thesis_fields(self) -> None:
+        if self.baseline is not None:
+            raise ValueError(f"Entry {self.id!r}: a baseline makes the entry a check (kind='check')")
         if self.verdict is not None and self.verdict not in VERDICTS:
             raise ValueError(f"Entry {self.id!r}: verdict must be one of {VERDICTS}")
         if self.verdict is None and self.thesis is None:
             raise ValueError(f"Entry {self.id!r}: a qualitative entry (thesis None) needs a verdict")
         if self.verdict == NOT_REPRODUCIBLE and not self.reason:
             raise ValueError(f"Entry {self.id!r}: 'not reproducible' needs a reason")
-        self.values = {k: _clean(v) for k, v in self.values.items()}
-        self.group = self.group or self.id.split(".")[0]
+        if (self.thesis is not None and self.relation in ("=", "~") and self.printed is None
+                and self.atol is None):
+            raise ValueError(f"Entry {self.id!r}: relation {self.relation!r} needs the printed text "
+                             f"of the thesis value (its last digit sets the precision)")
 
     def ours(self, variant: str | None = None) -> float | None:
         return self.values.get(variant or self.default)
 
-    def finalize(self) -> None:
-        """Fill the verdicts of the default and the best variant (idempotent).
+    def _judge(self, value: float | None) -> tuple[str, str]:
+        if self.kind == "check":
+            v, why = judge(self.baseline, value, self.relation, self.rtol, self.atol)
+            return (HOLDS if v == REPRODUCED else FAILS), why
+        return judge(self.thesis, value, self.relation, self.rtol, self.atol, self.printed)
 
-        A forced verdict (set by the study) holds for every variant; otherwise each variant's
-        verdict follows :func:`judge`.
+    def finalize(self) -> None:
+        """Fill the verdict of the scored variant (idempotent).
+
+        A forced verdict (set by the study) holds for every variant; otherwise the verdict
+        follows :func:`judge` on the declared variant's value.
         """
-        if self.best not in self.values:
-            self.best = self.default
         if self.verdict is None:
-            v, why = judge(self.thesis, self.ours(), self.relation, self.rtol, self.atol)
+            v, why = self._judge(self.ours())
             self.verdict, self.reason = v, "; ".join(x for x in (self.reason, why) if x)
             self._judged = True
-        if self.best == self.default or not self._judged:
-            self.verdict_best, self.reason_best = self.verdict, self.reason
-        else:
-            self.verdict_best, self.reason_best = judge(
-                self.thesis, self.ours(self.best), self.relation, self.rtol, self.atol)
-        self.auto_note = (self._closest() if self._judged and self.verdict == DIFFERS
-                          and len(self.values) > 1 else "")
+        self.auto_note = self._others() if self._judged and len(self.values) > 1 else ""
+
+    @property
+    def count(self) -> str:
+        """The summary count this entry falls in (a check: ``holds``/``fails``)."""
+        if self.kind == "check" or self.verdict != REPRODUCED:
+            return self.verdict or ""
+        return FITTED if self.fitted else INDEPENDENT
 
     @property
     def notes(self) -> str:
         """The study's note and the computed one."""
         return "; ".join(x for x in (self.note, self.auto_note) if x)
 
-    def _closest(self) -> str:
-        """Whether any variant reproduces the number, for a 'differs' entry."""
-        hits = [k for k, v in self.values.items()
-                if judge(self.thesis, v, self.relation, self.rtol, self.atol)[0] == REPRODUCED]
+    def _others(self) -> str:
+        """What the other variants give (shown, not scored)."""
+        ok = REPRODUCED if self.kind == "thesis" else HOLDS
+        others = {k: v for k, v in self.values.items() if k != self.default}
+        hits = [k for k, v in others.items() if self._judge(v)[0] == ok]
+        if self.verdict == ok:
+            return ""
         if hits:
-            return f"{len(hits)} of {len(self.values)} variants reproduce it"
-        finite = {k: v for k, v in self.values.items() if v is not None}
+            return (f"{len(hits)} of {len(others)} other variants would pass it (not scored: "
+                    f"the computation's variant is declared)")
+        finite = {k: v for k, v in others.items() if v is not None}
         if not finite or self.thesis is None or self.relation not in ("=", "~"):
-            return "no variant reproduces it"
-        thesis = self.thesis
-        k = min(finite, key=lambda k: abs(finite[k] - thesis))
-        return f"no variant reproduces it (closest {_fmt(finite[k])}: `{k}`)"
+            return "no other variant passes it"
+        k = min(finite, key=lambda k: abs(finite[k] - self.thesis))
+        return f"no other variant passes it (closest {_fmt(finite[k])}: `{k}`)"
 
     def to_json(self) -> dict[str, Any]:
-        return {"id": self.id, "thesis": self.thesis, "values": self.values,
-                "default": self.default, "best": self.best, "verdict": self.verdict,
-                "verdict_best": self.verdict_best, "reason": self.reason,
-                "reason_best": self.reason_best,
-                "rel_diff": rel_diff(self.ours(), self.thesis),
-                "rel_diff_best": rel_diff(self.ours(self.best), self.thesis),
+        return {"id": self.id, "kind": self.kind, "thesis": self.thesis, "printed": self.printed,
+                "baseline": self.baseline, "values": self.values, "default": self.default,
+                "computation": self.computation, "fitted": self.fitted, "verdict": self.verdict,
+                "count": self.count, "reason": self.reason,
+                "rel_diff": rel_diff(self.ours(), self.thesis if self.kind == "thesis" else self.baseline),
                 "relation": self.relation, "unit": self.unit, "where": self.where,
                 "note": self.notes, "group": self.group}
 
@@ -240,38 +362,6 @@ def _clean(v: Any) -> float | None:
         return None
     v = float(v)
     return v if math.isfinite(v) else None
-
-
-def _choose_best(entries: list[Entry]) -> None:
-    """Per group, the variant that reproduces most entries, then the smallest RMS log ratio."""
-    groups: dict[str, list[Entry]] = {}
-    for e in entries:
-        groups.setdefault(e.group, []).append(e)
-    for members in groups.values():
-        judged = [e for e in members if e.verdict is None or e._judged]
-        judged = [e for e in judged if e.thesis is not None]
-        default = members[0].default
-        common = set.intersection(*(set(e.values) for e in judged)) if judged else set()
-        best, best_key = default, None
-        for var in sorted(common, key=lambda v: (v != default, v)):
-            key = _fit(judged, var)
-            if best_key is None or key < best_key:
-                best, best_key = var, key
-        for e in members:
-            e.best = best if best in e.values else e.default
-
-
-def _fit(entries: list[Entry], var: str) -> tuple[int, float]:
-    """(-number reproduced, RMS log(ours/thesis) over the '='/'~' entries) of one variant."""
-    hits, logs = 0, []
-    for e in entries:
-        v = e.values.get(var)
-        hits += judge(e.thesis, v, e.relation, e.rtol, e.atol)[0] == REPRODUCED
-        if e.relation in ("=", "~") and e.thesis is not None and e.thesis != 0:
-            r = v / e.thesis if v is not None else -1.0
-            logs.append(math.log(r) if r > 0 else math.inf)
-    rms = math.sqrt(sum(x * x for x in logs) / len(logs)) if logs else 0.0
-    return -hits, rms
 
 
 # --------------------------------------------------------------------------- figures
@@ -291,7 +381,7 @@ class _Figure:
 
 
 def load_thesis(path: Path | str) -> dict[str, dict[str, Any]]:
-    """Thesis targets by id from a ``runtime/studies/thesis_<model>.json`` file."""
+    """Thesis targets by id from a study's ``thesis.json`` file."""
     with Path(path).open(encoding="utf-8") as fh:
         doc = json.load(fh)
     return {e["id"]: e for e in doc["entries"]}
@@ -318,11 +408,31 @@ class Report:
     meta: dict[str, Any] = field(default_factory=dict)
     variants_doc: str = ""
     extra: dict[str, Any] = field(default_factory=dict)  # further top-level keys of report.json
+    computations: dict[str, Computation] = field(default_factory=dict)
+
+    def declare(self, *computations: Computation) -> None:
+        """Declare computations (each name once)."""
+        for c in computations:
+            if c.name in self.computations and self.computations[c.name] != c:
+                raise ValueError(f"Report: computation {c.name!r} declared twice, differently")
+            self.computations[c.name] = c
 
     def add(self, entry: Entry) -> Entry:
-        """Add one entry (ids must be unique)."""
+        """Add one entry (ids unique; several variants need a declared computation)."""
         if any(e.id == entry.id for e in self.entries):
             raise ValueError(f"Report: duplicate entry id {entry.id!r}")
+        if entry.computation:
+            comp = self.computations.get(entry.computation)
+            if comp is None:
+                raise ValueError(f"Report: entry {entry.id!r} names the undeclared computation "
+                                 f"{entry.computation!r}; declared: {sorted(self.computations)}")
+            if entry.default != comp.variant:
+                raise ValueError(f"Report: entry {entry.id!r} scores {entry.default!r}, but its "
+                                 f"computation {comp.name!r} declares {comp.variant!r}")
+            entry.fitted = comp.fits(entry.id)
+        elif len(entry.values) > 1:
+            raise ValueError(f"Report: entry {entry.id!r} has variants {sorted(entry.values)} but no "
+                             f"declared computation to choose among them")
         self.entries.append(entry)
         return entry
 
@@ -337,30 +447,58 @@ class Report:
         self.sections.append((title, markdown))
 
     def finalize(self) -> None:
-        """Choose the best variants and fill the verdicts."""
-        _choose_best(self.entries)
+        """Fill the verdicts."""
         for e in self.entries:
             e.finalize()
 
     def counts(self) -> dict[str, int]:
-        return {v: sum(e.verdict == v for e in self.entries) for v in VERDICTS}
+        """The four counts over the thesis numbers."""
+        self.finalize()
+        thesis = [e for e in self.entries if e.kind == "thesis"]
+        return {c: sum(e.count == c for e in thesis) for c in COUNTS}
+
+    def check_counts(self) -> dict[str, int]:
+        """Checks that hold and fail."""
+        self.finalize()
+        checks = [e for e in self.entries if e.kind == "check"]
+        return {c: sum(e.verdict == c for e in checks) for c in (HOLDS, FAILS)}
 
     def to_json(self) -> dict[str, Any]:
         return {"model": self.model, "title": self.title, "verdict_rule": VERDICT_RULE,
-                "counts": self.counts(), "entries": [e.to_json() for e in self.entries],
+                "counts": self.counts(), "check_counts": self.check_counts(),
+                "computations": [{"name": c.name, "variant": c.variant, "why": c.why,
+                                  "fitted": list(c.fitted)} for c in self.computations.values()],
+                "entries": [e.to_json() for e in self.entries],
                 "figures": [{"file": f"{f.name}.png", "caption": f.caption} for f in self.figures],
                 "sections": [{"title": t, "markdown": m} for t, m in self.sections],
                 "meta": self.meta, **self.extra}
 
+    def headline(self) -> str:
+        """One line: the four counts and the checks."""
+        n = sum(e.kind == "thesis" for e in self.entries)
+        text = f"{n} thesis numbers: " + ", ".join(f"{k} {v}" for v, k in self.counts().items())
+        cc = self.check_counts()
+        if sum(cc.values()):
+            text += f"; {sum(cc.values())} checks: {cc[HOLDS]} hold, {cc[FAILS]} fail"
+        return text
+
     def markdown(self) -> str:
-        lines = [f"# {self.title}", ""]
-        c = self.counts()
-        lines += [f"{len(self.entries)} numbers: " + ", ".join(f"{n} {v}" for v, n in c.items()), "",
-                  f"**Verdict rule.** {VERDICT_RULE}", ""]
+        self.finalize()
+        lines = [f"# {self.title}", "", self.headline(), "", f"**Verdict rules.** {VERDICT_RULE}", ""]
+        if self.computations:
+            lines += ["## Computations and their declared variants", "",
+                      "| computation | scored variant | how it was chosen | fitted to |", "|---|---|---|---|"]
+            for c in self.computations.values():
+                lines.append(f"| {c.name} | `{c.variant}` | {c.why} | "
+                             f"{', '.join(f'`{f}`' for f in c.fitted) or '-'} |")
+            lines.append("")
         if self.variants_doc:
             lines += ["## Variants", "", self.variants_doc, ""]
-        for group, members in _grouped(self.entries):
+        for group, members in _grouped(e for e in self.entries if e.kind == "thesis"):
             lines += [f"## {group}", "", _md_table(members), ""]
+        checks = [e for e in self.entries if e.kind == "check"]
+        if checks:
+            lines += ["## Checks (not reproductions)", "", _md_checks(checks), ""]
         for title, md in self.sections:
             lines += [f"## {title}", "", md.strip(), ""]
         if self.figures:
@@ -372,17 +510,16 @@ class Report:
         return "\n".join(lines)
 
     def summary(self) -> str:
-        """Plain-text table for a terminal: id, thesis, ours (default), rel. diff, verdict."""
-        rows = [("id", "thesis", "ours", "rel", "verdict", "best variant: ours, verdict")]
+        """Plain-text table for a terminal: id, thesis (or baseline), ours, rel. diff, verdict."""
+        self.finalize()
+        rows = [("id", "thesis or [check] bound", "ours", "rel", "verdict")]
         for e in self.entries:
-            best = "" if e.best == e.default else f"{_fmt(e.ours(e.best))} {e.verdict_best}"
-            rows.append((e.id, _fmt(e.thesis, e.relation), _fmt(e.ours()),
-                         _pct(rel_diff(e.ours(), e.thesis)), e.verdict or "", best))
+            ref = e.thesis if e.kind == "thesis" else e.baseline
+            label = _fmt(ref, e.relation) + ("" if e.kind == "thesis" else " [check]")
+            rows.append((e.id, label, _fmt(e.ours()), _pct(rel_diff(e.ours(), ref)), e.count))
         widths = [max(len(r[k]) for r in rows) for k in range(5)]
-        out = ["  ".join(r[k].ljust(widths[k]) for k in range(5)) + ("  " + r[5] if r[5] else "")
-               for r in rows]
-        c = self.counts()
-        out.append(f"{len(self.entries)} numbers: " + ", ".join(f"{n} {v}" for v, n in c.items()))
+        out = ["  ".join(r[k].ljust(widths[k]) for k in range(5)).rstrip() for r in rows]
+        out.append(self.headline())
         return "\n".join(out)
 
     def write(self, out: Path | str, dpi: int = 110) -> dict[str, Path]:
@@ -406,6 +543,66 @@ class Report:
         (out / "report.json").write_text(json.dumps(self.to_json(), indent=1, default=_json_default))
         (out / "report.md").write_text(self.markdown())
         return {"report.json": out / "report.json", "report.md": out / "report.md"}
+
+
+# --------------------------------------------------------------------------- shared builder
+class ReportBuilder:
+    """What every study's report builder shares: entries from the thesis file, checks,
+    figures, and running the parts.
+
+    Parameters
+    ----------
+    report : Report
+        The report filled.
+    thesis : mapping
+        Thesis targets by id (:func:`load_thesis`).
+    """
+
+    def __init__(self, report: Report, thesis: Mapping[str, dict[str, Any]]) -> None:
+        self.rep, self.thesis = report, thesis
+
+    def entry(self, key: str, values: dict, default: str | None = None, *,
+              computation: str = "", **kw: Any) -> Entry:
+        """Add a thesis entry; value, printed text, relation, unit and location from the thesis
+        file unless given; the scored variant is the computation's declared one."""
+        t = self.thesis.get(key, {})
+        kw.setdefault("thesis", t.get("value"))
+        kw.setdefault("printed", t.get("printed"))
+        kw.setdefault("relation", t.get("relation", "="))
+        kw.setdefault("unit", t.get("unit", ""))
+        kw.setdefault("where", t.get("where", ""))
+        if default is None:
+            default = (self.rep.computations[computation].variant if computation in self.rep.computations
+                       else next(iter(values)))
+        return self.rep.add(Entry(id=key, values=values, default=default, computation=computation, **kw))
+
+    def check(self, key: str, values: dict, baseline: float, relation: str, where: str,
+              default: str | None = None, *, computation: str = "", **kw: Any) -> Entry:
+        """Add a check: ours against one of our own baselines or a bound that holds by
+        construction (``where`` says which)."""
+        if default is None:
+            default = (self.rep.computations[computation].variant if computation in self.rep.computations
+                       else next(iter(values)))
+        return self.rep.add(Entry(id=key, values=values, default=default, kind="check", baseline=baseline,
+                                  relation=relation, where=where, computation=computation, **kw))
+
+    def figure(self, name: str, caption: str, ncols: int = 1, nrows: int = 1, **kw: Any):
+        """A new figure added to the report (see :func:`new_figure`)."""
+        fig, ax = new_figure(ncols, nrows, **kw)
+        self.rep.add_figure(name, fig, caption)
+        return fig, ax
+
+    def run_parts(self, parts: Iterable[str], only: str | None = None) -> dict[str, float]:
+        """Call the builder's method of each part (or of ``only``); seconds per part."""
+        parts = tuple(parts)
+        if only is not None and only not in parts:
+            raise ValueError(f"run_report: only must be one of {parts}, got {only!r}")
+        seconds = {}
+        for part in parts if only is None else (only,):
+            t0 = time.perf_counter()
+            getattr(self, part)()
+            seconds[part] = round(time.perf_counter() - t0, 3)
+        return seconds
 
 
 def _json_default(o: Any) -> Any:
@@ -436,18 +633,36 @@ def _pct(r: float | None) -> str:
     return "" if r is None else f"{100 * r:+.1f}%"
 
 
+def _unit(e: Entry) -> str:
+    return f" {e.unit}" if e.unit not in ("", "1") else ""
+
+
+def _others_cell(e: Entry) -> str:
+    others = [f"`{k}` {_fmt(v)}" for k, v in e.values.items() if k != e.default]
+    return "; ".join(others)
+
+
 def _md_table(members: list[Entry]) -> str:
-    head = ("| id | thesis | ours (default) | rel. diff | verdict | best variant | ours (best) "
-            "| rel. diff | verdict (best) | reason / note |")
-    rows = [head, "|" + "---|" * 10]
+    rows = ["| id | thesis | ours | rel. diff | verdict | other variants (not scored) | reason / note |",
+            "|" + "---|" * 7]
     for e in members:
-        same = e.best == e.default
         why = "; ".join(x for x in (e.reason, e.notes) if x)
+        thesis = _fmt(e.thesis, e.relation)
+        if e.printed is not None and e.thesis is not None and (
+                not _is_number(e.printed) or float(e.printed) != e.thesis):
+            thesis += f" (printed {e.printed})"
         rows.append("| " + " | ".join([
-            f"`{e.id}`", _fmt(e.thesis, e.relation) + (f" {e.unit}" if e.unit not in ("", "1") else ""),
-            _fmt(e.ours()), _pct(rel_diff(e.ours(), e.thesis)), e.verdict or "",
-            "(default)" if same else f"`{e.best}`",
-            "" if same else _fmt(e.ours(e.best)),
-            "" if same else _pct(rel_diff(e.ours(e.best), e.thesis)),
-            "" if same else (e.verdict_best or ""), why.replace("|", "/")]) + " |")
+            f"`{e.id}`", thesis + _unit(e), _fmt(e.ours()), _pct(rel_diff(e.ours(), e.thesis)),
+            e.count, _others_cell(e), why.replace("|", "/")]) + " |")
+    return "\n".join(rows)
+
+
+def _md_checks(checks: list[Entry]) -> str:
+    rows = ["| id | baseline | ours | verdict | baseline / bound from | other variants | note |",
+            "|" + "---|" * 7]
+    for e in checks:
+        rows.append("| " + " | ".join([
+            f"`{e.id}`", _fmt(e.baseline, e.relation) + _unit(e), _fmt(e.ours()), e.verdict or "",
+            e.where.replace("|", "/"), _others_cell(e),
+            "; ".join(x for x in (e.reason, e.notes) if x).replace("|", "/")]) + " |")
     return "\n".join(rows)

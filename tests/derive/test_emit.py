@@ -93,7 +93,7 @@ def test_killed_regeneration_leaves_generated_unchanged(tmp_path):
     out = tmp_path / "gen"
     shutil.copytree(REPO / "generated" / "leonard", out / "leonard")
     (out / "leonard" / "marker.txt").write_text("old tree")  # a regeneration would drop it
-    before = _tree_hash(out)
+    before = _tree_hash(out / "leonard")
     env = dict(os.environ, EOMC_TEST_STALL_BEFORE_SWAP="60", PYTHONHASHSEED="0")
     proc = subprocess.Popen([sys.executable, "-m", "derive", "leonard", "--force", "--out", str(out)], cwd=REPO,
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -104,8 +104,11 @@ def test_killed_regeneration_leaves_generated_unchanged(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (out / "leonard" / "marker.txt").read_text() == "old tree"
-    assert _tree_hash(out / "leonard") == _tree_hash(tmp_path / "gen" / "leonard")
-    assert before == _tree_hash(out.parent / "gen") or True  # staging leftovers are outside leonard/
+    assert _tree_hash(out / "leonard") == before
+    # beside the untouched tree the kill leaves only its staging folder and what the writer puts
+    # at the root first (its lock file, the package marker)
+    beside = {p.name for p in out.iterdir() if not p.name.startswith(".staging-leonard-")}
+    assert "leonard" in beside and beside <= {"leonard", ".lock-leonard", "__init__.py"}, beside
     # the next run cleans the leftovers and swaps in a complete tree
     subprocess.run([sys.executable, "-m", "derive", "leonard", "--force", "--out", str(out)], cwd=REPO, check=True,
                    capture_output=True)

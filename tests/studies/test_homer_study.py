@@ -119,7 +119,8 @@ def test_report_part_writes_json(tmp_path):
     assert ids <= {e["id"] for e in thesis["entries"]}
     assert {"homer.fig14.pid_over_pd.position", "homer.pid.position_error.max"} <= ids
     for e in doc["entries"]:
-        assert e["default"] in e["values"] and e["verdict"] in ("reproduced", "differs", "not reproducible")
+        assert e["default"] in e["values"] and e["count"] in ("reproduced (independent)", "reproduced (fitted)",
+                                                              "differs", "not reproducible", "holds", "fails")
     assert (tmp_path / "fig14_17.png").stat().st_size > 0
     assert rep.meta["only"] == "pid"
     with pytest.raises(ValueError, match="only"):

@@ -356,16 +356,21 @@ def test_quick_report_end_to_end(tmp_path):
                 "fig4_25.ts0_2.x", "ahp.differential"):
         assert key in ids, key
     for e in doc["entries"]:
-        assert e["default"] in e["values"] and e["best"] in e["values"]
+        assert e["default"] in e["values"]
         assert e["verdict"] in ("reproduced", "differs", "not reproducible")
         if e["verdict"] == "not reproducible":
             assert e["reason"]
     assert ids["table4_2.ts0_2.xdot.max"]["verdict"] == "not reproducible"    # erratum L6
-    assert ids["table4_1.encoders.phi.max"]["verdict"] == "reproduced"
-    assert ids["optimal_S.forward"]["verdict"] == "reproduced"
-    assert ids["fig4_25.ts0_2.x"]["verdict_best"] == "reproduced"
+    # the filter's encoder reading was chosen by fitting Table 4.1: its reproductions are not independent
+    assert ids["table4_1.encoders.phi.max"]["count"] == "reproduced (fitted)"
+    assert ids["table4_2.ts0_2.x.max"]["fitted"] is False
+    assert ids["optimal_S.forward"]["count"] == "reproduced (independent)"
+    # Fig. 4.25 is scored on the LQG loop's declared variant (the predictor), as an error about zero
+    fig = ids["fig4_25.ts0_2.x"]
+    assert fig["computation"] == ids["table4_2.ts0_2.x.max"]["computation"] == "lqg_loop"
+    assert fig["verdict"] == "differs" and "RMS cross-track error about zero" in fig["note"]
     assert len(doc["figures"]) >= 15 and all((tmp_path / f["file"]).exists() for f in doc["figures"])
-    assert rep.counts()["reproduced"] > 0.7 * len(rep.entries)
+    assert sum(rep.counts().values()) == len(rep.entries)
 
 
 def test_monte_carlo_chunks_equal_one_batch_and_any_executor(st, dask_cluster):

@@ -1,13 +1,15 @@
-"""The three quick reports end to end: their numbers match the values recorded before the
-runtime was reorganized, and their verdict counts are the recorded ones.
+"""The three quick reports end to end: their numbers, verdicts and counts are the recorded ones,
+and they follow the verdict rules.
 
-``data/quick_report_values.json`` holds, per study, every entry's values (all variants) and the
-verdict counts of ``python -m runtime report <study> --quick``. Entries in milliseconds are
-machine timings and are not compared. Tolerance: 1e-9 relative, plus 1e-9 absolute in the
-entry's unit (a nanometre, a nanovolt): the reports also list round-off measures (constraint
-drift ~1e-11 m/s, a wrapper drift ~1e-17) whose last bits depend on the order of floating-point
-operations, not on the model; everything physical is many orders above that floor.
-Intentional changes of a number update the data file in the same commit, with the reason.
+``data/quick_report_values.json`` holds, per study, every entry's values (all variants), its
+verdict (the summary count it falls in), the four counts and the check counts of
+``python -m runtime report <study> --quick``. Entries in milliseconds are machine timings:
+neither their values nor their verdicts are compared (performance lives in bench/). Tolerance: 1e-9 relative, plus 1e-9 absolute in the entry's unit
+(a nanometre, a nanovolt): the reports also list round-off measures (constraint drift ~1e-11
+m/s, a wrapper drift ~1e-17) whose last bits depend on the order of floating-point operations,
+not on the model; everything physical is many orders above that floor.
+Intentional changes of a number or a verdict update the data file in the same commit, with the
+reason.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from runtime.report import COUNTS, KINDS, VERDICT_RULE
 from runtime.studies import available
 
 DATA = json.loads((Path(__file__).parent / "data" / "quick_report_values.json").read_text())
@@ -29,7 +32,7 @@ def report(request, tmp_path_factory):
     name = request.param
     out = tmp_path_factory.mktemp(name)
     available()[name].run_report(out, quick=True)
-    return name, json.loads((out / "report.json").read_text())
+    return name, json.loads((out / "report.json").read_text()), (out / "report.md").read_text()
 
 
 def _close(a, b) -> bool:
@@ -43,7 +46,7 @@ def _close(a, b) -> bool:
 
 
 def test_numbers_unchanged(report):
-    name, doc = report
+    name, doc, _ = report
     recorded = DATA[name]["values"]
     got = {e["id"]: e["values"] for e in doc["entries"] if e["unit"] != "ms"}
     assert set(got) == set(recorded), f"{name}: entries added {set(got) - set(recorded)}, " \
@@ -53,6 +56,40 @@ def test_numbers_unchanged(report):
     assert not bad, f"{name}: {len(bad)} values changed, e.g. {bad[:5]}"
 
 
-def test_verdict_counts(report):
-    name, doc = report
-    assert doc["counts"] == DATA[name]["counts"]
+def test_verdicts_and_the_four_counts(report):
+    name, doc, md = report
+    assert doc["counts"] == DATA[name]["counts"] and list(doc["counts"]) == list(COUNTS)
+    untimed = [e for e in doc["entries"] if e["unit"] != "ms"]
+    checks = [e["count"] for e in untimed if e["kind"] == "check"]
+    assert {c: checks.count(c) for c in ("holds", "fails")} == DATA[name]["check_counts"]
+    got = {e["id"]: e["count"] for e in untimed}
+    changed = {i: (DATA[name]["verdicts"].get(i), v) for i, v in got.items() if DATA[name]["verdicts"].get(i) != v}
+    assert not changed, f"{name}: verdicts changed (recorded, now): {changed}"
+    thesis = [e for e in doc["entries"] if e["kind"] == "thesis"]
+    assert sum(doc["counts"].values()) == len(thesis)
+    head = md.split("\n## ")[0]  # the rules and the counts come before any table
+    assert VERDICT_RULE in head and all(c in head for c in COUNTS)
+
+
+def test_one_declared_variant_per_computation(report):
+    """No number is scored under a variant chosen for it alone."""
+    name, doc, _ = report
+    comps = {c["name"]: c for c in doc["computations"]}
+    for e in doc["entries"]:
+        assert e["kind"] in KINDS
+        if len(e["values"]) > 1 or e["computation"]:
+            c = comps[e["computation"]]
+            assert e["default"] == c["variant"], e["id"]
+            fitted = any(e["id"] == f or (f.endswith(".") and e["id"].startswith(f)) for f in c["fitted"])
+            assert e["fitted"] == fitted, e["id"]
+        else:
+            assert not e["fitted"]
+        if e["kind"] == "check":
+            assert e["thesis"] is None and e["count"] in ("holds", "fails"), e["id"]
+        elif e["count"] == "reproduced (fitted)":
+            assert e["fitted"], e["id"]
+    variants_by_comp: dict = {}
+    for e in doc["entries"]:
+        if e["computation"]:
+            variants_by_comp.setdefault(e["computation"], set()).add(e["default"])
+    assert all(len(v) == 1 for v in variants_by_comp.values()), variants_by_comp

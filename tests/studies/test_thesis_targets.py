@@ -56,7 +56,7 @@ def test_structure(doc: dict) -> None:
     ids = [e["id"] for e in entries]
     assert len(ids) == len(set(ids)), "duplicate ids"
     for e in entries:
-        assert set(e) <= {"id", "value", "unit", "where", "text", "note", "kind", "relation"}, e
+        assert set(e) <= {"id", "value", "printed", "unit", "where", "text", "note", "kind", "relation"}, e
         assert ID_RE.match(e["id"]), e["id"]
         v = e["value"]
         assert v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -71,6 +71,22 @@ def test_structure(doc: dict) -> None:
 def thesis_text(name: str) -> Path | None:
     """The plain-text thesis ``name`` from the first folder of THESIS_DIRS that has it."""
     return next((d / name for d in THESIS_DIRS if (d / name).is_file()), None)
+
+
+def test_printed_text_is_in_the_raw_text(doc: dict) -> None:
+    """The printed precision comes from the printed text: every value stated as '=' or '~'
+    carries it, and it is a piece of the OCR snippet (digits, or the words of the statement)."""
+    for e in doc["entries"]:
+        if e["value"] is not None and e["relation"] in ("=", "~"):
+            assert isinstance(e.get("printed"), str) and e["printed"].strip(), e["id"]
+        if "printed" in e:
+            assert e["printed"] in e["text"], e["id"]
+            try:
+                shown = float(e["printed"])
+            except ValueError:
+                continue
+            # the printed number is the value, possibly in another unit: a nonzero ratio
+            assert (shown == 0) == (e["value"] == 0), e["id"]
 
 
 def test_text_is_raw_ocr_at_cited_line(doc: dict) -> None:

@@ -57,10 +57,10 @@ from runtime.casadi_tools import BufferedFunction, make_function
 from runtime.closed_loop import ClosedLoopRun
 from runtime.model import GeneratedModel, load
 from runtime.plant import reduced_state_dynamics, rk4
-from runtime.report import DIFFERS, REPRODUCED, Entry, new_figure
+from runtime.report import DIFFERS, REPRODUCED, Computation, Entry, new_figure
 from runtime.trajectories import circle
 
-from .setup import LIMITS, table2_sigma, table3_gains
+from .setup import LIMITS, table2_sigma, table3_gains, thesis_printed
 
 __all__ = ["Sensing", "Gains", "ModelPieces", "model_pieces", "build_filter", "closed_loop", "run"]
 
@@ -70,6 +70,7 @@ VICON_EVERY = GRID // 120
 IGPS_EVERY = GRID // 40
 TABLE_II = table2_sigma()[:3]       # x, y, psi std
 TABLE_II_RATE = table2_sigma()[3:]  # their rates
+TABLE_II_RATE_PRINTED = tuple(thesis_printed(f"table2.{k}_rate") for k in ("xy", "xy", "psi"))
 ACCEL_PSD = np.array([1e-6, 1e-6, 4e-6])  # (m/s^2)^2/Hz, (rad/s^2)^2/Hz
 DIVERGED = 0.5        # m or rad: a tracking error this large ends a run as diverged
 SETTLE = 2.0          # s simulated after the reference has come to rest
@@ -425,19 +426,33 @@ def _zero_jerk_table(sensing: Sensing) -> tuple[dict[str, dict[str, dict[str, fl
     return out, head + "\n" + "\n".join(rows)
 
 
+COMPUTATIONS = (
+    Computation("onboard_feedback", "ekf", "Ch. V: the onboard computer feeds the controller the EKF's "
+                "estimate, propagated from each measurement's time stamp to the time the control is applied"),
+    Computation("zero_jerk", "pos_matched", "Sec. IV.A.2: Table II is the noise after the framework's "
+                "zero-jerk filter; its position std fixes the filter's tuning"),
+)
+
+
 def _entries(summ: dict, zj: dict) -> list[Entry]:
+    """The latency loop's errors (one entry per gain set and error, the feedbacks as variants), the
+    EKF-is-better claim and the zero-jerk filter's rate stds."""
     out = []
-    where = "Sec. IV.B targets (1 cm, 0.01 rad) under 0.24 s latency (Fig. 6 text); Ch. V onboard EKF"
-    for (fbk, g), s in summ.items():
-        if fbk not in LATE:
-            continue
+    where = "Sec. IV.B targets (1 cm, 0.01 rad) under 0.24 s latency with the latency gains (Fig. 6 text)"
+    for g in (LATENCY_GAINS, ZERO_LATENCY_GAINS):
         for what, key, unit in (("position", "pos", "m"), ("orientation", "psi", "rad")):
-            out.append(Entry(
-                id=f"ekf_latency.{g.label}.{fbk}.{what}", values={"ours": s[f"{key}_mean"]}, default="ours",
-                thesis=0.01, relation="<", unit=unit, where=where,
-                note=(f"{LABELS[fbk]}; K_P={g.Kp:g}, K_D={g.Kd:g}; mean over {s['runs']} run(s) of the per-run "
-                      f"maximum (std {s[f'{key}_std']:.2g}); {s['diverged']} run(s) stopped as diverged "
-                      f"(error > {DIVERGED})")))
+            vals = {f: summ[(f, g)][f"{key}_mean"] for f in ("ekf",) + tuple(x for x in LATE if x != "ekf")}
+            s = summ[("ekf", g)]
+            note = (f"K_P={g.Kp:g}, K_D={g.Kd:g}; mean over {s['runs']} run(s) of the per-run maximum (std "
+                    f"{s[f'{key}_std']:.2g}); {s['diverged']} EKF run(s) stopped as diverged (error > {DIVERGED}); "
+                    + "; ".join(f"`{f}`: {LABELS[f]}" for f in LATE))
+            kw = dict(thesis=0.01, printed="0.01", relation="<", where=where)
+            if g is ZERO_LATENCY_GAINS:  # the thesis retuned the gains for latency: no claim for these
+                kw = dict(kind="check", baseline=0.01, relation="<",
+                          where="the 1 cm / 0.01 rad target with the zero-latency gains under 0.24 s latency "
+                                "(the thesis retuned the gains for latency and claims nothing for these)")
+            out.append(Entry(id=f"ekf_latency.{g.label}.{what}", values=vals, default="ekf",
+                             computation="onboard_feedback", unit=unit, note=note, **kw))
     for g in (LATENCY_GAINS, ZERO_LATENCY_GAINS):
         ekf = summ[("ekf", g)]
         raws = [summ[(f, g)] for f in ("late_state", "late_zero_jerk")]  # realizable ones
@@ -457,7 +472,8 @@ def _entries(summ: dict, zj: dict) -> list[Entry]:
         z = zj[axis]
         out.append(Entry(
             id=f"zero_jerk.table2.{axis}_rate", values={k: z[k]["rate_std"] for k in ("pos_matched", "loop_tuned")},
-            default="pos_matched", thesis=float(TABLE_II_RATE[0 if axis == "xy" else 2]), relation="=", unit=unit,
+            default="pos_matched", computation="zero_jerk", thesis=float(TABLE_II_RATE[0 if axis == "xy" else 2]),
+            printed=TABLE_II_RATE_PRINTED[0 if axis == "xy" else 2], relation="=", unit=unit,
             where="Table II with Sec. IV.A.2 (noise after the framework's zero-jerk Kalman filter)",
             note=(f"steady-state rate std of a zero-jerk filter on 120 Hz VICON (std "
                   f"{'1 mm' if axis == 'xy' else '2 mrad'}, assumed); pos_matched: tuned to Table II's position "
@@ -579,4 +595,5 @@ def run(out_dir: Path | str, quick: bool = False) -> dict[str, Any]:
             "zero_jerk_loop_tuning": {"freq_hz": ZJ_FREQ_HZ, "phase_deg": ZJ_PHASE_DEG},
             "summary": {f"{f}.{g.label}": s for (f, g), s in summ.items()}, "nees": nees, "zero_jerk": zj,
             "replay": replay, "seconds": time.perf_counter() - t_start}
-    return {"entries": _entries(summ, zj), "figures": figures, "tables": tables, "meta": meta}
+    return {"entries": _entries(summ, zj), "computations": COMPUTATIONS, "figures": figures, "tables": tables,
+            "meta": meta}

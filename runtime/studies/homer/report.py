@@ -14,6 +14,7 @@ from runtime import trajectories as tr
 from runtime.closed_loop import Backend, Results, Run
 from runtime.control import ziegler_nichols
 from runtime.parallel import Parallel
+from runtime.report import Computation, ReportBuilder
 
 from .robustness import (
     Combination,
@@ -39,34 +40,36 @@ from .tuning import (
 
 
 # =========================================================================== the report
-class _Builder:
+COMPUTATIONS = (
+    Computation("latency_model", "stamped", "Ch. IV: the latency is of the measurements ('latent "
+                "measurements'), so the late pose is compared with the reference of its own time stamp; "
+                "the caster encoders are onboard and current (Ch. V)"),
+    Computation("experiments", "no_latency", "Ch. V: the onboard EKF propagates each measurement to the "
+                "time the control is applied, so the controller sees no latency"),
+    Computation("tuning", "force", "Ch. III.C: the commanded forces act, limited by the voltage limiter "
+                "(the thesis' simulation model)"),
+    Computation("frequency", "naive", "Ch. VII.A: the acceleration 'was simply truncated' and the "
+                "experiments ran on that reference (its inconsistency is the thesis' explanation of "
+                "the knee; the consistent one is the fix it proposes)"),
+)
+
+
+class _Builder(ReportBuilder):
     """Computes the report's parts, one method each."""
 
     def __init__(self, study: HomerStudy, quick: bool, report, out: Path, par: Parallel | None = None,
                  runs: int | None = None) -> None:
-        self.st, self.quick, self.rep, self.out = study, quick, report, out
+        report.declare(*COMPUTATIONS)
+        super().__init__(report, study.thesis)
+        self.st, self.quick, self.out = study, quick, out
         self.par, self.total_runs = par or Parallel(), runs
         self.timing: dict[str, Any] = {}
         self._pd: dict | None = None
 
-    # ---- helpers -------------------------------------------------------------------------
     def entry(self, key: str, values: dict, default: str | None = None, **kw):
-        from runtime.report import Entry
-
-        t = self.st.thesis.get(key, {})
+        """A thesis entry, listed under its figure's group."""
         kw.setdefault("group", GROUP_OF.get(key.split(".")[1], key.split(".")[1]))
-        kw.setdefault("thesis", t.get("value"))
-        kw.setdefault("relation", t.get("relation", "="))
-        kw.setdefault("unit", t.get("unit", ""))
-        kw.setdefault("where", t.get("where", ""))
-        return self.rep.add(Entry(id=key, values=values, default=default or next(iter(values)), **kw))
-
-    def figure(self, name: str, caption: str, ncols: int = 1, nrows: int = 1, **kw):
-        from runtime.report import new_figure
-
-        fig, ax = new_figure(ncols, nrows, **kw)
-        self.rep.add_figure(name, fig, caption)
-        return fig, ax
+        return super().entry(key, values, default, **kw)
 
     # ---- robustness ------------------------------------------------------------------------
     def robustness(self) -> None:
@@ -139,11 +142,11 @@ class _Builder:
         ori = {m: at(m, "orientation_max_rad_mean", 1.2) for m in out}
         pos["stamped"], ori["stamped"] = self._fig6["pos"], self._fig6["ori"]
         note = "0.24 s latency, 2x noise, true inertia 120 %; variants = latency models (module docstring)"
-        self.entry("homer.fig6.inertia120_noise2.position_error", pos, "stamped", note=note)
-        self.entry("homer.fig6.inertia120_noise2.orientation_error", ori, "stamped", note=note)
+        self.entry("homer.fig6.inertia120_noise2.position_error", pos, computation="latency_model", note=note)
+        self.entry("homer.fig6.inertia120_noise2.orientation_error", ori, computation="latency_model", note=note)
         below = {m: max(at(m, "position_max_m_mean", 0.8, nz) for nz in (1.0, 2.0)) for m in out}
         below["stamped"] = self._fig6["below"]
-        self.entry("homer.fig6.true_below_model.position_error", below, "stamped",
+        self.entry("homer.fig6.true_below_model.position_error", below, computation="latency_model",
                    note="0.24 s latency, true inertia 80 %: worst mean over the noise levels")
         return out
 
@@ -281,9 +284,10 @@ class _Builder:
         mean = {v: {k: ex[("pd", v, k)]["pos"].mean() for k in ex["kwcs"]} for v in ("no_latency", "latency_0_24")}
         omean = {v: {k: ex[("pd", v, k)]["ori"].mean() for k in ex["kwcs"]} for v in ("no_latency", "latency_0_24")}
         note = "simulated (mean over runs of the per-run maximum), worst KWC; hardware PD gains K_P 28, K_D 1"
-        self.entry("homer.fig10.pd.position_error.max", {v: max(m.values()) for v, m in mean.items()}, note=note)
+        self.entry("homer.fig10.pd.position_error.max", {v: max(m.values()) for v, m in mean.items()},
+                   computation="experiments", note=note)
         self.entry("homer.fig12.pd.orientation_error", {v: max(m.values()) for v, m in omean.items()},
-                   note=note + "; the hardware's orientation error came from disturbances not in the model "
+                   computation="experiments", note=note + "; the hardware's orientation error came from disturbances not in the model "
                    "(floor slope, friction: Ch. V-VI)")
         self._experiment_figure("fig10_13", ("pd",), "Simulated PD experiments (thesis Figs. 10-13): mean maximum "
                                 "position, velocity, orientation and angular-velocity errors over the runs with "
@@ -302,13 +306,15 @@ class _Builder:
 
         vs = ("no_latency", "latency_0_24")
         note = "simulated: mean over KWC of (PID mean / PD mean); no constant disturbance in the model"
-        self.entry("homer.fig14.pid_over_pd.position", {v: ratio("pos", v) for v in vs}, note=note)
-        self.entry("homer.fig16.pid_over_pd.orientation", {v: ratio("ori", v) for v in vs}, note=note)
-        self.entry("homer.fig15.pid_over_pd.velocity", {v: ratio("vel", v) for v in vs}, note=note)
-        self.entry("homer.fig15.pid_over_pd.velocity_kwc1_0", {v: ratio("vel", v, (k1,)) for v in vs}, note="KWC 1.0")
+        ex_ = {"computation": "experiments"}
+        self.entry("homer.fig14.pid_over_pd.position", {v: ratio("pos", v) for v in vs}, note=note, **ex_)
+        self.entry("homer.fig16.pid_over_pd.orientation", {v: ratio("ori", v) for v in vs}, note=note, **ex_)
+        self.entry("homer.fig15.pid_over_pd.velocity", {v: ratio("vel", v) for v in vs}, note=note, **ex_)
+        self.entry("homer.fig15.pid_over_pd.velocity_kwc1_0", {v: ratio("vel", v, (k1,)) for v in vs},
+                   note="KWC 1.0", **ex_)
         for what, key in (("pos", "homer.pid.position_error.max"), ("ori", "homer.pid.orientation_error.max")):
             self.entry(key, {v: max(ex[("pid", v, k)][what].mean() for k in ex["kwcs"]) for v in vs},
-                       note="simulated PID (Table IV gains), worst KWC")
+                       note="simulated PID (Table IV gains), worst KWC", **ex_)
         self._experiment_figure("fig14_17", ("pd", "pid"), "Simulated PD and PID (thesis Figs. 14-17): as "
                                 "Figs. 10-13 with the Table IV PID gains beside the PD, no latency.")
         if not any(s[0].startswith("PD / PID") for s in self.rep.sections):
@@ -380,14 +386,17 @@ class _Builder:
                         "under P control is a sampled double integrator, unstable for every K_P > 0: no ultimate gain")
         for axis in ("xy", "psi"):
             vals = {v: found[(axis, v)][0] for v in ("force", "backemf", "backemf_delay")}
-            self.entry(f"homer.table4.{axis}.Ku", vals, "force", note=reason_force if vals["force"] is None else "")
+            self.entry(f"homer.table4.{axis}.Ku", vals, computation="tuning",
+                       note=reason_force if vals["force"] is None else "")
             for g in ("Kp", "Ki", "Kd"):
                 self.entry(f"homer.table4.{axis}.{g}",
-                           {v: (getattr(zn[(axis, v)], g) if zn[(axis, v)] else None) for v in vals}, "force",
+                           {v: (getattr(zn[(axis, v)], g) if zn[(axis, v)] else None) for v in vals},
+                           computation="tuning",
                            note="eq. 6.11 applied to the simulated K_U, P_U (the thesis then tweaked manually)")
         self.entry("homer.pid.P_U", {v: max((found[(a, v)][1] for a in ("xy", "psi")), default=None)
                                      if all(found[(a, v)][0] is not None for a in ("xy", "psi")) else None
-                                     for v in ("force", "backemf", "backemf_delay")}, "force", group="table4",
+                                     for v in ("force", "backemf", "backemf_delay")}, computation="tuning",
+                   group="table4",
                    note="longest of the two motions' periods at K_U")
         lines = ["| motion | variant | K_U [1/s^2] | P_U [s] | K_P | K_I | K_D | 2 pi / sqrt(K_U) [s] |",
                  "|---|---|---|---|---|---|---|---|"]
@@ -506,7 +515,7 @@ class _Builder:
             if pts:
                 fs, es = (np.array(v) for v in zip(*pts))
                 vals[trunc] = _knee(fs, es, base)
-        self.entry("homer.fig21.A0_02.knee", vals, "consistent",
+        self.entry("homer.fig21.A0_02.knee", vals, computation="frequency",
                    note=f"lowest frequency where the rotational RMS error at A = 0.02 rad exceeds twice the "
                    f"zero-amplitude error; none up to {max(freqs):g} Hz counts as not computed")
         lines = ["| motion | truncation | A | " + " | ".join(f"{f:g} Hz" for f in freqs) + " |",
@@ -536,6 +545,7 @@ class _Builder:
         from . import ekf as homer_ekf
 
         got = homer_ekf.run(self.out, quick=self.quick)
+        self.rep.declare(*got.get("computations", ()))
         for e in got.get("entries", []):
             self.rep.add(e)
         for f in got.get("figures", []):
@@ -671,13 +681,9 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, backend:
                  extra={"robustness": []})
     rep.variants_doc = VARIANTS_DOC
     runs_per_combination(runs, robustness_grid(quick)[0], 0)  # a bad --runs fails before any work
-    seconds = {}
     with Parallel.from_options(out / ".chunks", workers, scheduler, resume) as par:
         b = _Builder(HomerStudy(backend=backend, cache=cache), quick, rep, out, par, runs)
-        for part in PARTS if only is None else (only,):
-            t0 = time.perf_counter()
-            getattr(b, part)()
-            seconds[part] = round(time.perf_counter() - t0, 3)
+        seconds = b.run_parts(PARTS, only)
     rep.add_section("Assumptions", ASSUMPTIONS)
     if b.timing:
         rep.add_section("Timings", _timing_markdown(b.timing))
@@ -706,14 +712,16 @@ def _timing_markdown(t: dict) -> str:
 
 
 VARIANTS_DOC = """\
-Where the thesis leaves a modelling choice open, entries carry one value per variant:
+Where the thesis leaves a modelling choice open, entries carry one value per variant; the scored one
+is the computation's declared variant (above):
 
-| entries | variants (first = default) |
+| entries | variants |
 |---|---|
 | Fig. 6 | latency model: `stamped` (late pose vs the reference at its stamp), `current_reference`, \
 `all_late` (caster encoders late too) |
 | Figs. 10-17 | `no_latency` (the EKF predicts to the control time), `latency_0_24` (0.24 s, stamped, no compensation) |
 | Table IV | drive: `force` (forces exerted as commanded, the thesis' simulation), `backemf` (voltages \
 without back-EMF compensation: viscous drag), `backemf_delay` (and one 50 Hz period of latency) |
-| Fig. 21 | truncation: `consistent` (acceleration clipped and integrated), `naive` (clipped only, as the thesis) |
+| Fig. 21 | truncation: `naive` (acceleration clipped only, as the thesis' experiments), `consistent` \
+(clipped and integrated, the fix the thesis proposes) |
 """

@@ -15,6 +15,7 @@ import scipy.optimize
 from runtime import ahp
 from runtime.parallel import Parallel
 from runtime.studies import OptionError
+from runtime.report import Computation, ReportBuilder, load_thesis
 
 from .monte_carlo import (
     MonteCarlo,
@@ -40,7 +41,8 @@ from .setup import (
 THESIS_FILE = Path(__file__).resolve().parent / "thesis.json"
 PARTS = ("ahp", "structure", "sweeps", "table4_1", "table4_2", "monte_carlo")
 VARIANTS_DOC = """\
-A variant is named by its five options; the first value of each is the default.
+A variant is named by its five options; the first value of each is the reading the computations
+declare (see above for how each was chosen).
 
 | option | values | erratum | default and why |
 |---|---|---|---|
@@ -88,40 +90,35 @@ class _Grids:
         return cls(101, 101, 481, 61, 101, 200, 1000, 200, (0.0, POS_S, BODY))
 
 
-class _Builder:
+_CUR = DEFAULT.replace(estimator="current").name
+COMPUTATIONS = (
+    Computation("ahp_synthesis", "synthesis=raw", "Table 2.1 prints the goodness on the ratings' own "
+                "scale (6.400 for the differential): the ratings enter as given, not normalized; "
+                "read off the goodness cells themselves", fitted=("ahp.goodness.",)),
+    Computation("model", DEFAULT.name, "the vehicle model of Chapter 3 as printed: k_E = 1.344 "
+                "(erratum L1: what the thesis computed with), the printed Gamma_d of eq. 87 (L3)"),
+    Computation("kalman", DEFAULT.name, "the Kalman filter of eqs. 88-89 as printed, P-hat the "
+                "estimate-error covariance the text tabulates; sigma_ENC on the wheel rate (erratum "
+                "L4) was chosen because it fits Table 4.1 (eqs. 61/73 put it on the motor shaft)",
+                fitted=("table4_1.",)),
+    Computation("lqg_loop", DEFAULT.name, "one LQG loop for Table 4.2, the mean closed-loop "
+                "sigma and Fig. 4.25: the Kalman filter's reading, the regulator on the one-step "
+                "prediction x(k|k-1), Matlab's discrete lqgreg default (the thesis works in Matlab, "
+                "Section 3.4)"),
+)
+
+
+class _Builder(ReportBuilder):
     """Computes every part of the report; one method per part."""
 
     def __init__(self, study: Leonard, grids: _Grids, report, par: Parallel | None = None) -> None:
-        from runtime.report import (
-            load_thesis,  # local: keeps the study importable without matplotlib
-        )
-
-        self.st, self.g, self.rep = study, grids, report
+        report.declare(*COMPUTATIONS)
+        super().__init__(report, load_thesis(THESIS_FILE))
+        self.st, self.g = study, grids
         self.par = par or Parallel()
-        self.thesis = load_thesis(THESIS_FILE)
         self.progress = _progress()
         self.c = np.linspace(0.0, BODY, grids.n_c)
         self.s = np.linspace(0.0, BODY, grids.n_s)
-
-    # ---- helpers --------------------------------------------------------------------------
-    def entry(self, key: str, values: dict, default: str | None = None, **kw):
-        """Add an entry; thesis value, relation, unit and location from the thesis file."""
-        from runtime.report import Entry
-
-        t = self.thesis.get(key, {})
-        kw.setdefault("thesis", t.get("value"))
-        kw.setdefault("relation", t.get("relation", "="))
-        kw.setdefault("unit", t.get("unit", ""))
-        kw.setdefault("where", t.get("where", ""))
-        default = default or (DEFAULT.name if DEFAULT.name in values else next(iter(values)))
-        return self.rep.add(Entry(id=key, values=values, default=default, **kw))
-
-    def figure(self, name: str, caption: str, ncols: int = 1, nrows: int = 1, **kw):
-        from runtime.report import new_figure
-
-        fig, ax = new_figure(ncols, nrows, **kw)
-        self.rep.add_figure(name, fig, caption)
-        return fig, ax
 
     # ---- Table 2.1 ------------------------------------------------------------------------
     def ahp(self) -> None:
@@ -145,9 +142,9 @@ class _Builder:
                for mode in ("raw", "distributive", "ideal")}
         for alt in doc["alternatives"]:
             self.entry(f"ahp.goodness.{alt}", {f"synthesis={m}": r.goodness[alt] for m, r in res.items()},
-                       default="synthesis=raw", group="ahp.overall")
+                       computation="ahp_synthesis", group="ahp.overall")
             self.entry(f"ahp.{alt}", {f"synthesis={m}": r.overall[alt] for m, r in res.items()},
-                       default="synthesis=raw", group="ahp.overall")
+                       computation="ahp_synthesis", group="ahp.overall")
 
     # ---- poles, controllability, observability --------------------------------------------
     def structure(self) -> None:
@@ -165,9 +162,9 @@ class _Builder:
             Fm = {v.name: st.continuous(st.params(0.0, POS_S, V=speed, variant=v), True)[0][0]
                   for v in ke}
             self.entry(f"poles.motors.alpha_prime.{sense}", {n: f[1, 1] for n, f in Fm.items()},
-                       note="" if fwd else "k_E in SI makes alpha' > 0 backward (erratum L1)")
+                       computation="model", note="" if fwd else "k_E in SI makes alpha' > 0 backward (erratum L1)")
             if fwd:
-                self.entry("poles.motors.gamma", {n: f[0, 0] for n, f in Fm.items()})
+                self.entry("poles.motors.gamma", {n: f[0, 0] for n, f in Fm.items()}, computation="model")
         self.entry("poles.motors.alpha_prime.backward_C21_H_400", {DEFAULT.name: None},
                    verdict="not reproducible",
                    reason="the C21-H-400's constants other than R_a are not given in the thesis")
@@ -188,20 +185,26 @@ class _Builder:
                 for v in Variant.grid("ke"):
                     drops[(motor, fwd, v.name)] = st.observability_drops(
                         case=Case(motor=motor, forward=fwd), variant=v)
-        sing = lambda key: min(drops[key], key=lambda s: abs(s - 0.83)) if drops[key] else None
-        self.entry("singularity.L_S", {DEFAULT.name: sing((False, True, DEFAULT.name))},
-                   note="rank-drop scan of the GPS-only observability matrix, torque model, "
-                        "C at the back, forward")
-        self.entry("singularity.L_S_backward", {DEFAULT.name: sing((False, False, DEFAULT.name))},
-                   thesis=0.8297, relation="=", unit="m",
-                   where="Section 4.2.2.1 ('valid in both senses of motion'), line 1211 of the seed",
-                   note="same scan, backward motion")
+        def sing(key):  # the scan's rank drop; several would be reported, not picked from
+            d = drops[key]
+            return (d[0] if len(d) == 1 else None), (f"; {len(d)} drops in the scan: "
+                                                     + ", ".join(f"{x:.4f}" for x in d) if len(d) > 1 else "")
+        for key, fwd, kw in (("singularity.L_S", True, {}),
+                             ("singularity.L_S_backward", False, dict(
+                                 thesis=0.8297, printed="0.8297", relation="=", unit="m",
+                                 where="Section 4.2.2.1 ('valid in both senses of motion'), line 1211 "
+                                       "of the seed"))):
+            value, more = sing((False, fwd, DEFAULT.name))
+            self.entry(key, {DEFAULT.name: value}, note=f"the rank drop of the GPS-only observability "
+                       f"matrix scanned over S from -2 to 3 m, torque model, C at the back, "
+                       f"{'forward' if fwd else 'backward'}" + more, **kw)
         inside = lambda s: s is not None and 0.0 <= s <= BODY
         for fwd, sense in ((True, "forward"), (False, "backward")):
             vals = {}
             for v in Variant.grid("ke"):
                 d = drops[(True, fwd, v.name)]
-                vals[v.name] = min(d, key=lambda s: abs(s - POS_S)) if d else None
+                on_body = [s for s in d if inside(s)]
+                vals[v.name] = on_body[0] if on_body else (d[0] if d else None)
             s0 = vals[DEFAULT.name]
             if inside(s0):
                 verdict, why = "differs", (f"the thesis claims full observability for any C and S; with "
@@ -211,7 +214,7 @@ class _Builder:
                 verdict, why = "reproduced", ("no rank drop on the body" + (
                     f" (the drop lies at S = {s0:.4f} m, outside it)" if s0 is not None else ""))
             self.entry(f"observability_loss.motor_gps.{sense}", vals, thesis=None, relation="=",
-                       unit="m", verdict=verdict, reason=why,
+                       unit="m", verdict=verdict, reason=why, computation="model",
                        where="Section 3.4 / 4.3.1 (claim: observable for any C, S); erratum L7")
         any_inside = any(inside(s) for d in drops.values() for s in d)
         self.entry("observability.rank", {DEFAULT.name: 4 if any_inside else 5},
@@ -410,7 +413,7 @@ class _Builder:
         for fw, key in ((True, "optimal_S.with_motors"), (False, "optimal_S.with_motors.backward")):
             cross, argmin, env = self.optimal_antenna(cases[fw])
             opt[fw] = (cross if cross is not None else argmin, env)
-            kw: dict[str, Any] = {} if fw else {"thesis": 0.4064, "relation": "~", "unit": "m", "where":
+            kw: dict[str, Any] = {} if fw else {"thesis": 0.4064, "printed": "in the middle", "relation": "~", "unit": "m", "where":
                                 "Section 4.3.2 ('for both backward and forward motion'), "
                                 "line 1352 of the seed"}
             self.entry(key, {DEFAULT.name: opt[fw][0]},
@@ -442,7 +445,7 @@ class _Builder:
                     if state == "xdot":
                         ex = f(res[DEFAULT.name][enc].xdot_exact)
                         note = f"thesis' formula; from the full covariance: {ex:.4g}"
-                    self.entry(f"table4_1.{col}.{state}.{mm}", vals, note=note)
+                    self.entry(f"table4_1.{col}.{state}.{mm}", vals, computation="kalman", note=note)
         self._improvements("table4_1", cells, ("no_encoders", "encoders"))
         self._fig4_20()
         self._fig4_22(res[DEFAULT.name])
@@ -460,7 +463,8 @@ class _Builder:
             kw = {}
             if table == "table4_2" and state == "xdot":
                 kw = {"verdict": "not reproducible", "reason": _L6}
-            self.entry(f"{table}.improvement.{state}", vals, **kw)
+            self.entry(f"{table}.improvement.{state}", vals,
+                       computation="kalman" if table == "table4_1" else "lqg_loop", **kw)
 
     def _fig4_20(self) -> None:
         """Encoder resolutions 500/1000/2000 PPR (Fig. 4.20)."""
@@ -512,8 +516,9 @@ class _Builder:
                     vals = {n: f(r[Ts][state]) for n, r in res.items()}
                     cells[(col, state, mm)] = vals
                     kw = {"verdict": "not reproducible", "reason": _L6} if state == "xdot" else {}
-                    self.entry(f"table4_2.{col}.{state}.{mm}", vals, **kw)
+                    self.entry(f"table4_2.{col}.{state}.{mm}", vals, computation="lqg_loop", **kw)
             self.entry(f"closed_loop.{col}.x_avg", {n: np.mean(r[Ts]["x"]) for n, r in res.items()},
+                       computation="lqg_loop",
                        note="mean over C of the closed-loop cross-track sigma (Lyapunov)")
         self._improvements("table4_2", cells, ("ts0_5", "ts0_2"))
         self._fig4_24(c, res)
@@ -538,30 +543,36 @@ class _Builder:
         case = Case(encoders=True, Ts=0.2)
         cs = list(g.mc_c)
         out, lyap = {}, {}
-        for v in (DEFAULT, DEFAULT.replace(estimator="current")):
+        for v in (DEFAULT, Variant.parse(_CUR)):
             mc = MonteCarlo(st, case, v)
             t0 = time.perf_counter()
             out[v.name] = mc.run(cs, n_runs=g.mc_runs, n_steps=g.mc_steps, burn_in=g.mc_burn, parallel=self.par,
                                  name=f"monte_carlo_{v.estimator}")
             out[v.name]["seconds"] = time.perf_counter() - t0
             lyap[v.name] = st.closed_loop(np.array(cs), case=case, variant=v).std
-        self.entry("fig4_25.ts0_2.x", {n: float(np.max(r["std"][:, IX["x"]])) for n, r in out.items()},
-                   note="nonlinear Monte Carlo, sample sigma about the ensemble mean, worst over C in "
-                        + ", ".join(f"{x:.3f}" for x in cs) + " m")
+        x = IX["x"]
+        k = int(np.argmax(out[DEFAULT.name]["rms"][:, x]))
+        r0 = out[DEFAULT.name]
+        self.entry("fig4_25.ts0_2.x", {n: float(np.max(r["rms"][:, x])) for n, r in out.items()},
+                   computation="lqg_loop",
+                   note=f"nonlinear Monte Carlo, RMS cross-track error about zero, worst over C in "
+                        + ", ".join(f"{c:.3f}" for c in cs) + f" m; there (C = {cs[k]:.3f} m) the "
+                        f"mean offset is {r0['mean'][k, x]:+.4f} m and the spread about it "
+                        f"{r0['std'][k, x]:.4f} m")
         self._mc_section(cs, out, lyap)
         self._fig4_25(out[DEFAULT.name], lyap[DEFAULT.name])
 
     def _mc_section(self, cs: list, out: dict, lyap: dict) -> None:
         """Markdown table: Monte Carlo against Lyapunov per C and state."""
-        rows = ["| variant | C [m] | state | MC sigma | Lyapunov sigma | MC / Lyapunov | MC mean |",
-                "|---|---|---|---|---|---|---|"]
+        rows = ["| variant | C [m] | state | MC sigma | Lyapunov sigma | MC / Lyapunov | MC mean | MC RMS |",
+                "|---|---|---|---|---|---|---|---|"]
         for n, r in out.items():
             for k, ck in enumerate(cs):
                 for state in ("x", "y", "phi"):
                     i = IX[state]
                     rows.append(f"| `{n.split(',')[3]}` | {ck:.3f} | {state} | {r['std'][k, i]:.4f} | "
                                 f"{lyap[n][k, i]:.4f} | {r['std'][k, i] / lyap[n][k, i]:.3f} | "
-                                f"{r['mean'][k, i]:+.4f} |")
+                                f"{r['mean'][k, i]:+.4f} | {r['rms'][k, i]:.4f} |")
         r0 = out[DEFAULT.name]
         div = sum(int(np.sum(r["diverged"])) for r in out.values())
         text = (f"{r0['n_runs']} runs x {r0['n_steps']} periods of 0.2 s per C (first {r0['burn_in']} "
@@ -573,7 +584,9 @@ class _Builder:
                 f"4.35 m/s; erratum L1). The ensemble mean of x and y is not zero: the slip noise "
                 f"correlates ydot and phidot (eq. 87's second column), which the nonlinear yaw "
                 f"dynamics turn into a steady yaw bias that the regulator (no integral action) "
-                f"leaves as a cross-track offset; sigma is taken about the ensemble mean.\n\n")
+                f"leaves as a cross-track offset. Fig. 4.25 speaks of the cross-track error, so "
+                f"the number scored is the RMS about zero (the spread about the mean and the "
+                f"offset are listed beside it).\n\n")
         self.rep.add_section("Monte Carlo of the nonlinear loop (Fig. 4.25)", text + "\n".join(rows))
 
     def _fig4_25(self, r: dict, lyap: np.ndarray) -> None:
@@ -635,13 +648,9 @@ def run_report(out: Path, quick: bool = False, only: str | None = None, runs: in
     t_start = time.perf_counter()
     rep = Report("leonard", "Leonard: GPS navigation study (thesis 000, Chapters 2 and 4) reproduced")
     rep.variants_doc = VARIANTS_DOC
-    timings = {}
     with Parallel.from_options(Path(out) / ".chunks", workers, scheduler, resume) as par:
         b = _Builder(Leonard(), grids, rep, par)
-        for part in PARTS if only is None else (only,):
-            t0 = time.perf_counter()
-            getattr(b, part)()
-            timings[part] = round(time.perf_counter() - t0, 3)
+        timings = b.run_parts(PARTS, only)
     rep.meta = {"quick": quick, "only": only, "grids": dataclasses.asdict(b.g), "seconds": timings}
     t0 = time.perf_counter()
     rep.write(out)   # figures first, then the json/md (rewritten below with the totals)

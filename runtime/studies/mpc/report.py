@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.model import GeneratedModel, load
-from runtime.report import Report
+from runtime.report import Computation, Report, ReportBuilder
 
 from .homer import (
     _homer_case,
@@ -92,74 +92,89 @@ def _figure_lqg(mc: dict):
     return fig
 
 
-def _entries(res: dict) -> list:
-    from runtime.report import Entry
+COMPUTATIONS = (
+    Computation("law", "mpc", "the study is about the MPC; the law it is compared with (clipped LQR, "
+                "PD with the limiter) is shown beside it"),
+    Computation("noise_law", "mpc_linear", "the MPC on the LQG's own linear model and Kalman predictor: "
+                "like with like against the Leonard loop; the nonlinear-model MPC is shown beside it"),
+)
+BY_CONSTRUCTION = "holds by construction: "
+BASELINE = "baseline (ours): "
+TARGET = "target: "
 
-    E = []
-    lin, lane, mc, hom = res["leonard"]["line"], res["leonard"]["lane_change"], res.get("lqg"), \
-        res["homer"]
-    E.append(Entry("mpc.leonard.line.final_cross_track", {"mpc": lin["mpc"].metrics[
-        "final_abs_cross_track_m"], "lqr": lin["lqr"].metrics["final_abs_cross_track_m"]}, "mpc",
-        thesis=0.01, relation="<", unit="m", where="design target (converges to the line)",
-        note="straight line from 1 m offset, noise free; +-24 V correction limits"))
-    E.append(Entry("mpc.leonard.line.rms_cross_track", {"mpc": lin["mpc"].metrics[
-        "rms_cross_track_m"]}, "mpc", thesis=lin["lqr"].metrics["rms_cross_track_m"],
-        relation="<=", unit="m", where="LQR (clipped) of the same weights",
-        note="MPC no worse than the clipped LQR"))
-    E.append(Entry("mpc.leonard.lane_change.max_cross_track", {"mpc": lane["mpc"].metrics[
-        "max_abs_cross_track_m"], "lqr": lane["lqr"].metrics["max_abs_cross_track_m"]}, "mpc",
-        thesis=0.1, relation="<", unit="m", where="design target (3.5 m lane change at V)"))
+
+def _report(res: dict) -> Report:
+    """The MPC report's entries. Every number of the MPC study is a check: the MPC against our own
+    baselines, bounds that hold by construction, and targets (none reproduces a thesis number)."""
+    rep = Report("mpc", "Model predictive control with OSQP on the generated models (Leonard, HOMER)")
+    rep.declare(*COMPUTATIONS)
+    b = ReportBuilder(rep, {})
+    _leonard_checks(b, res)
+    _noise_checks(b, res)
+    _homer_checks(b, res)
+    return rep
+
+
+def _leonard_checks(b: ReportBuilder, res: dict) -> None:
+    lin, lane = res["leonard"]["line"], res["leonard"]["lane_change"]
+    both = lambda r, key: {"mpc": r["mpc"].metrics[key], "lqr": r["lqr"].metrics[key]}
+    b.check("mpc.leonard.line.final_cross_track", both(lin, "final_abs_cross_track_m"), 0.01, "<",
+            TARGET + "converges to the line (1 cm)", computation="law", unit="m",
+            note="straight line from 1 m offset, noise free; +-24 V correction limits")
+    b.check("mpc.leonard.line.rms_cross_track", {"mpc": lin["mpc"].metrics["rms_cross_track_m"]},
+            lin["lqr"].metrics["rms_cross_track_m"], "<=", BASELINE + "the clipped LQR of the same weights",
+            unit="m", note="MPC no worse than the clipped LQR")
+    b.check("mpc.leonard.lane_change.max_cross_track", both(lane, "max_abs_cross_track_m"), 0.1, "<",
+            TARGET + "3.5 m lane change at V within 10 cm", computation="law", unit="m")
     for name, r in (("line", lin), ("lane_change", lane)):
-        E.append(Entry(f"mpc.leonard.{name}.max_correction", {"mpc": r["mpc"].metrics[
-            "max_abs_correction_V"]}, "mpc", thesis=LEONARD_LIMIT + 1e-6, relation="<=",
-            unit="V", where="input bound |u - u0| <= 24 V"))
-        E.append(Entry(f"mpc.leonard.{name}.median_step", {"mpc": 1e3 * r["mpc"].metrics[
-            "median_step_s"]}, "mpc", thesis=1.0, relation="<", unit="ms",
-            where="per-step time, N = 20, linearization included"))
-        E.append(Entry(f"mpc.leonard.{name}.fallbacks", {"mpc": r["mpc"].metrics["fallbacks"]},
-                       "mpc", thesis=0.0, relation="<=", where="unsolved QPs"))
+        m = r["mpc"].metrics
+        b.check(f"mpc.leonard.{name}.max_correction", {"mpc": m["max_abs_correction_V"]}, LEONARD_LIMIT + 1e-6,
+                "<=", BY_CONSTRUCTION + "the QP's input bound |u - u0| <= 24 V", unit="V")
+        b.check(f"mpc.leonard.{name}.median_step", {"mpc": 1e3 * m["median_step_s"]}, 1.0, "<",
+                TARGET + "per-step time below 1 ms, N = 20, linearization included", unit="ms")
+        b.check(f"mpc.leonard.{name}.fallbacks", {"mpc": m["fallbacks"]}, 0.0, "<=",
+                TARGET + "every QP solved")
+
+
+def _noise_checks(b: ReportBuilder, res: dict) -> None:
+    mc, ms = res.get("lqg"), res.get("lqg_small")
     if mc is not None:
-        E.append(Entry("mpc.leonard.noise.sigma_x", {c: mc[c]["sigma_x_m"] for c in NOISE_LAWS},
-                       "mpc_linear", thesis=0.1, relation="<", unit="m",
-                       where="thesis Fig. 4.25 (cross-track sigma below 10 cm at Ts = 0.2)",
-                       note=f"GPS + encoders, Kalman predictor, sigma about the ensemble mean "
-                            f"(mean x of the LQG {mc['lqg']['mean_x_m']:+.3f} m); the LQG's own "
-                            f"Lyapunov sigma is {mc['lyapunov_sigma_x_m']:.3f} m with this noise "
-                            "model (the Leonard report: below 10 cm only with the current "
-                            "estimator)"))
-    ms = res.get("lqg_small")
+        b.check("mpc.leonard.noise.sigma_x", {c: mc[c]["rms_x_m"] for c in NOISE_LAWS}, 0.1, "<",
+                TARGET + "the cross-track error bound of the Leonard thesis' Fig. 4.25 (10 cm at Ts = "
+                "0.2 s), applied to the MPC", computation="noise_law", unit="m",
+                note=f"GPS + encoders, Kalman predictor; RMS cross-track error about zero (mean offset "
+                     f"{mc['mpc_linear']['mean_x_m']:+.3f} m, spread about it "
+                     f"{mc['mpc_linear']['sigma_x_m']:.3f} m); the LQG's own Lyapunov sigma is "
+                     f"{mc['lyapunov_sigma_x_m']:.3f} m with this noise model")
     if ms is not None:
-        E.append(Entry("mpc.leonard.noise_small.sigma_x_vs_lqg", {c: ms[c]["sigma_x_m"] for c in
-                                                                  ("mpc_linear", "mpc")},
-                       "mpc_linear", thesis=ms["lqg"]["sigma_x_m"], relation="~", unit="m",
-                       where=f"LQG of the study, same draws, noise x {ms['noise_scale']:g}",
-                       note="MPC on the LQG's linear model equals the LQR until a limit binds"))
-    for name, pair in hom.items():
+        b.check("mpc.leonard.noise_small.sigma_x_vs_lqg", {c: ms[c]["sigma_x_m"] for c in ("mpc_linear", "mpc")},
+                ms["lqg"]["sigma_x_m"], "~", BASELINE + f"the LQG of the study, same draws, noise x "
+                f"{ms['noise_scale']:g}", computation="noise_law", unit="m",
+                note="MPC on the LQG's linear model equals the LQR until a limit binds")
+
+
+def _homer_checks(b: ReportBuilder, res: dict) -> None:
+    for name, pair in res["homer"].items():
         m, d = pair["mpc"].metrics, pair["pd"].metrics
-        E.append(Entry(f"mpc.homer.{name}.max_voltage", {"mpc": m["max_abs_voltage_V"],
-                                                         "pd": d["max_abs_voltage_V"]}, "mpc",
-                       thesis=24.0 + 1e-6, relation="<=", unit="V",
-                       where="motor limit V_max (generated motor_voltage)"))
-        E.append(Entry(f"mpc.homer.{name}.constraint_drift", {"mpc": m["max_constraint_drift"],
-                                                              "pd": d["max_constraint_drift"]},
-                       "mpc", thesis=1e-6, relation="<", unit="m/s",
-                       where="max |A(q) qd| of the plant"))
-        E.append(Entry(f"mpc.homer.{name}.wrapper_drift", {"mpc": m["wrapper_drift"]}, "mpc",
-                       thesis=1e-12, relation="<", unit="m/s",
-                       where="A qd of the MPC's recovered caster rates"))
-        E.append(Entry(f"mpc.homer.{name}.max_pos_error", {"mpc": m["max_pos_error_m"],
-                                                           "pd": d["max_pos_error_m"]}, "mpc",
-                       thesis=d["max_pos_error_m"], relation="<=", unit="m",
-                       where="PD with the limiter, same reference",
-                       note="MPC no worse than the PD law"))
-        E.append(Entry(f"mpc.homer.{name}.fallbacks", {"mpc": m["fallbacks"]}, "mpc",
-                       thesis=0.0, relation="<=", where="unsolved QPs"))
-    kwc1 = hom.get("circle_kwc1")
+        b.check(f"mpc.homer.{name}.max_voltage", {"mpc": m["max_abs_voltage_V"], "pd": d["max_abs_voltage_V"]},
+                24.0 + 1e-6, "<=", BY_CONSTRUCTION + "the motor limit V_max (QP voltage rows; the PD's limiter)",
+                computation="law", unit="V")
+        b.check(f"mpc.homer.{name}.constraint_drift", {"mpc": m["max_constraint_drift"],
+                                                       "pd": d["max_constraint_drift"]},
+                1e-6, "<", BY_CONSTRUCTION + "the plant's caster rates solve A(q) qd = 0 (rounding only)",
+                computation="law", unit="m/s")
+        b.check(f"mpc.homer.{name}.wrapper_drift", {"mpc": m["wrapper_drift"]}, 1e-12, "<",
+                BY_CONSTRUCTION + "A qd of the MPC's recovered caster rates (rounding only)", unit="m/s")
+        b.check(f"mpc.homer.{name}.max_pos_error", {"mpc": m["max_pos_error_m"]}, d["max_pos_error_m"], "<=",
+                BASELINE + "the PD law with the limiter, same reference", unit="m",
+                note="MPC no worse than the PD law")
+        b.check(f"mpc.homer.{name}.fallbacks", {"mpc": m["fallbacks"]}, 0.0, "<=", TARGET + "every QP solved")
+    kwc1 = res["homer"].get("circle_kwc1")
     if kwc1 is not None:
-        E.append(Entry("mpc.homer.circle_kwc1.max_error_1cm", {"mpc": kwc1["mpc"].metrics[
-            "max_pos_error_m"], "pd": kwc1["pd"].metrics["max_pos_error_m"]}, "mpc",
-            thesis=0.01, relation="<", unit="m", where="thesis Ch. IV target (1 cm)"))
-    return E
+        b.check("mpc.homer.circle_kwc1.max_error_1cm", {"mpc": kwc1["mpc"].metrics["max_pos_error_m"],
+                                                        "pd": kwc1["pd"].metrics["max_pos_error_m"]},
+                0.01, "<", TARGET + "the 1 cm target of the HOMER thesis (Ch. IV), applied to the MPC",
+                computation="law", unit="m")
 
 
 def _noise_table(mc: dict) -> list[str]:
@@ -215,9 +230,10 @@ def _section(res: dict) -> str:
                   "(`runtime.studies.leonard.MonteCarlo`: its plant, the eq. 87 jumps on the "
                   "forward speed, its sensors and draws; the LQG is the study's compiled rollout "
                   "with the +-24 V clip), so `lqg` here is the Leonard report's Fig. 4.25 loop "
-                  "(predictor form, C at the back). sigma_x is taken about the ensemble mean as "
-                  "in that report; the mean offset (a second-order effect of the slip noise, "
-                  "which correlates speed and heading jumps) and the RMS about zero are listed. "
+                  "(predictor form, C at the back). The check scores the RMS cross-track error "
+                  "about zero, as that report does; sigma_x about the ensemble mean and the mean "
+                  "offset (a second-order effect of the slip noise, which correlates speed and "
+                  "heading jumps) are listed beside it. "
                   "`mpc_linear` uses the LQG's own linear model and matches the LQG. `mpc` "
                   "predicts with the nonlinear generated model, in which the speed moves the "
                   "cross-track error (x-dot = v sin phi); with the encoders the speed is "
@@ -325,7 +341,8 @@ def run(out_dir: Path, quick: bool = False) -> dict:
                                        if k != "x_traj"} for c in NOISE_LAWS},
         "homer": {k: {c: r.metrics for c, r in v.items()} for k, v in res["homer"].items()},
     }
-    return {"entries": _entries(res), "figures": figures,
+    rep = _report(res)
+    return {"report": rep, "entries": rep.entries, "figures": figures,
             "sections": [("MPC", _section(res))], "metrics": metrics,
             "seconds": time.perf_counter() - t0}
 
@@ -355,9 +372,7 @@ def run_report(out: Path, quick: bool = False, only: str | None = None) -> Repor
         raise ValueError(f"run_report: the MPC study has no part {only!r}")
     out = Path(out)
     res = run(out, quick=quick)
-    rep = Report("mpc", "Model predictive control with OSQP on the generated models (Leonard, HOMER)")
-    for e in res["entries"]:
-        rep.add(e)
+    rep = res["report"]
     for title, md in res["sections"]:
         rep.add_section(title, md)
     rep.add_section("Figures", "\n\n".join(f"**{f['name']}.** {f['caption']}\n\n![{f['name']}]({f['file']})"
