@@ -63,7 +63,7 @@ from runtime.casadi_tools import compile_c, mapaccum_nested
 from runtime.control_laws import computed_torque
 from runtime.model import GeneratedModel, ParamsLike
 from runtime.plant import ConstrainedPlant
-from runtime.validation import as_gain, as_samples, as_vector, positive
+from runtime.validation import as_gain, as_samples, as_vector, finite, positive
 from runtime.validation import period as check_period
 
 if TYPE_CHECKING:  # runtime.parallel is imported where chunks run
@@ -224,6 +224,12 @@ class ClosedLoop:
         Folder of compiled functions (:func:`cache_folder`).
     threads : int
         Threads of the map over runs (two threads on two cores gain about 1.3x).
+    disturbance : casadi.Function, optional
+        ``(q, qd, p) -> u_d``: input-space forces the model leaves out (friction, a floor
+        slope), added to the input that acts, evaluated at the true state and plant parameters.
+    encoder_quantum : float
+        Quantum of the onboard readings of the dependent coordinates (0: exact); their rates
+        are count differences over one period, so they come in steps of ``quantum / Ts``.
 
     Notes
     -----
@@ -238,7 +244,8 @@ class ClosedLoop:
     def __init__(self, model: GeneratedModel, *, substeps: int = 4, max_latency_steps: int = 12,
                  law: Literal["pid", "pd"] = "pid", limiter: bool = True,
                  error_groups: Sequence[Sequence[int]] | None = None, backend: Backend = "c",
-                 cache: Path | str | None = None, threads: int = 2) -> None:
+                 cache: Path | str | None = None, threads: int = 2,
+                 disturbance: ca.Function | None = None, encoder_quantum: float = 0.0) -> None:
         if backend not in ("c", "sx"):
             raise ValueError(f"backend must be 'c' or 'sx', got {backend!r}")
         if law not in ("pd", "pid"):
@@ -266,10 +273,32 @@ class ClosedLoop:
         has = set(model.functions)
         self._limit = model.function("limit_forces").sx if limiter and "limit_forces" in has else None
         self._volt = model.function("motor_voltage").sx if "motor_voltage" in has else None
+        self._disturbance = self._check_disturbance(disturbance)
+        self.encoder_quantum = finite("encoder_quantum", encoder_quantum)
+        if self.encoder_quantum < 0.0:
+            raise ValueError(f"encoder_quantum must be >= 0, got {encoder_quantum!r}")
         self._step: ca.Function | None = None
         self._compiled: ca.Function | None = None
         self.compile_info: dict = {}
         self._batches: dict[tuple, ca.Function] = {}
+
+    def _check_disturbance(self, f: ca.Function | None) -> ca.Function | None:
+        if f is None:
+            return None
+        n_q, n_u, n_p = self.plant.n_q, self.plant.n_u, len(self.model.param_names)
+        shapes = [f.size_in(i) for i in range(f.n_in())] if f.n_in() == 3 else None
+        if shapes != [(n_q, 1), (n_q, 1), (n_p, 1)] or f.n_out() != 1 or f.size_out(0) != (n_u, 1):
+            raise ValueError(f"disturbance must map (q ({n_q},), qd ({n_q},), p ({n_p},)) to u_d ({n_u},); "
+                             f"got inputs {[f.size_in(i) for i in range(f.n_in())]}, outputs "
+                             f"{[f.size_out(i) for i in range(f.n_out())]}")
+        return f
+
+    def _encoders(self, q, qd, Ts):
+        """Onboard readings of the dependent coordinates and rates (quantized when asked)."""
+        k, d = self.k, self.encoder_quantum
+        if not d:
+            return ca.vertcat(q[k:], qd[k:])
+        return ca.vertcat(ca.floor(q[k:] / d + 0.5) * d, ca.floor(qd[k:] * Ts / d + 0.5) * d / Ts)
 
     def _groups(self, error_groups) -> tuple[tuple[int, ...], ...]:
         if error_groups is None:
@@ -332,7 +361,7 @@ class ClosedLoop:
         z, pp, pc = X["z"], C["p_plant"], C["p_ctrl"]
         q, nu = z[:pl.n_q], z[pl.n_q:]
         qd = pl.speeds(q, nu, pp)
-        onboard = ca.vertcat(q[k:], qd[k:])  # encoders: dependent coordinates and rates, current
+        onboard = self._encoders(q, qd, C["Ts"][0])  # dependent coordinates and rates, current
         meas = ca.vertcat(q[:k] + C["sigma"][:k] * w[:k], qd[:k] + C["sigma"][k:] * w[k:])
         sample = ca.vertcat(meas, ref[:2 * k], onboard)
         late, buf_next = self._delay(X["buf"], sample, C["latency"])
@@ -349,6 +378,8 @@ class ClosedLoop:
             ei = X["ei"]
             u = self._law(qc, qdc, ref[2 * k:], e, ed, C["Kp"], C["Kd"], pc)
         u_act, sat = self._drive(q, qd, qc, qdc, u, pp, pc, C["drive"][0])
+        if self._disturbance is not None:
+            u_act = u_act + self._disturbance(q, qd, pp)
         h = C["Ts"][0] / self.substeps
         z_next = pl.rk4(z, u_act, pp, h, self.substeps)
         stats = self._statistics(X, q[:k] - ref[:k], qd[:k] - ref[k:2 * k], pl.residual(z, pp), sat,
@@ -678,7 +709,7 @@ class ClosedLoop:
             zs.append(z)
             q, nu = z[:pl.n_q], z[pl.n_q:]
             qd = pl.speeds_numeric(q, nu, pp)
-            onboard = np.r_[q[k:], qd[k:]]
+            onboard = np.asarray(self._encoders(q, qd, Ts), dtype=float).ravel()
             sample = np.r_[q[:k] + cfg["sigma"][:k] * W[j, :k], qd[:k] + cfg["sigma"][k:] * W[j, k:], r[:2 * k],
                            onboard]
             late = sample if L == 0 else line[self.max_latency - L]
@@ -694,6 +725,8 @@ class ClosedLoop:
             else:  # the guarded law: a singular configuration is an error naming q, not a huge input
                 u = computed_torque(m, qc, qdc, r[2 * k:], e, ed, cfg["Kp"], cfg["Kd"], pc)
             u_act, sat = self._drive_np(run.drive, q, qd, qc, qdc, u, pp, pc)
+            if self._disturbance is not None:
+                u_act = u_act + np.asarray(self._disturbance(q, qd, pp), dtype=float).ravel()
             for name, v in (("e", q[:k] - r[:k]), ("ed", qd[:k] - r[k:2 * k]), ("u", u_act), ("saturated", sat),
                             ("q", q), ("qd", qd)):
                 log[name].append(v)

@@ -16,9 +16,13 @@ the Monte Carlo runs in chunks on :mod:`runtime.parallel`'s executor):
 ``tuning``      Ch. VI, Table IV: Ziegler-Nichols automated, ultimate gain K_U and period P_U of
                 the straight line and the spin found by simulation, then eq. 6.11.
 ``frequency``   Ch. VII, Figs. 20 and 21: eq. 7.1 sinusoids on the line and the spin at KWC
-                0.75, acceleration truncated consistently (default) or naively (as the thesis).
+                0.75, acceleration truncated naively (as the thesis' experiments, scored) or
+                consistently (the fix the thesis proposes).
 ``ekf``         :mod:`runtime.studies.homer.ekf`: the EKF against late, time-stamped measurements.
 =============== ================================================================================
+
+``plant_options`` (full report only): :mod:`runtime.studies.homer.plant`, what the drive, rolling
+resistance, a floor slope and caster-encoder counts do to each number of Chs. V-VII.
 
 All numerics are :mod:`runtime.closed_loop` (one compiled closed-loop period, mapaccum over the
 horizon, map over runs), :mod:`runtime.trajectories` and :mod:`runtime.control`; this package

@@ -23,6 +23,7 @@ from .robustness import (
     robustness_run,
     runs_per_combination,
 )
+from .plant import HARDWARE, PlantOptions
 from .setup import (
     ASSUMPTIONS,
     GROUP_OF,
@@ -45,24 +46,37 @@ COMPUTATIONS = (
                 "measurements'), so the late pose is compared with the reference of its own time stamp; "
                 "the caster encoders are onboard and current (Ch. V)"),
     Computation("experiments", "no_latency", "Ch. V: the onboard EKF propagates each measurement to the "
-                "time the control is applied, so the controller sees no latency"),
-    Computation("tuning", "force", "Ch. III.C: the commanded forces act, limited by the voltage limiter "
-                "(the thesis' simulation model)"),
+                "time the control is applied, so the controller sees no latency; the motors get the voltages "
+                "of eq. 2.43 (hardware drive); no friction or slope (magnitudes not in the thesis)"),
+    Computation("tuning", "voltage", "Ch. VI.B tuned on the hardware, whose motors are 'commanded ... at "
+                "50 Hz' with the voltages of the motor model (eq. 2.43, Ch. II.D) at the speeds the controller "
+                "knows; no friction or slope (magnitudes not in the thesis; see the plant options)"),
     Computation("frequency", "naive", "Ch. VII.A: the acceleration 'was simply truncated' and the "
                 "experiments ran on that reference (its inconsistency is the thesis' explanation of "
                 "the knee; the consistent one is the fix it proposes)"),
 )
 
 
+TUNING_DRIVES = {"voltage": ("voltage", 0), "force": ("force", 0), "backemf": ("voltage_open", 0),
+                 "backemf_delay": ("voltage_open", 1)}   # drive and extra latency steps
+TUNING_VARIANTS = tuple(TUNING_DRIVES)
+OPTION_SWEEP = (HARDWARE, PlantOptions(drive="force"), PlantOptions(drive="voltage_open"),
+                HARDWARE.replace(rolling_resistance=0.005), HARDWARE.replace(rolling_resistance=0.01),
+                HARDWARE.replace(rolling_resistance=0.02), HARDWARE.replace(floor_slope_deg=0.5),
+                HARDWARE.replace(floor_slope_deg=1.0), HARDWARE.replace(caster_counts=4096),
+                HARDWARE.replace(caster_counts=1024))
+
+
 class _Builder(ReportBuilder):
     """Computes the report's parts, one method each."""
 
     def __init__(self, study: HomerStudy, quick: bool, report, out: Path, par: Parallel | None = None,
-                 runs: int | None = None) -> None:
+                 runs: int | None = None, hardware: PlantOptions = HARDWARE) -> None:
         report.declare(*COMPUTATIONS)
         super().__init__(report, study.thesis)
         self.st, self.quick, self.out = study, quick, out
         self.par, self.total_runs = par or Parallel(), runs
+        self.hw = study.with_options(hardware)  # the plant of the hardware chapters (V-VII)
         self.timing: dict[str, Any] = {}
         self._pd: dict | None = None
 
@@ -251,7 +265,7 @@ class _Builder(ReportBuilder):
         """PD and PID on the 1 m circle at the three KWCs, default and latency variant."""
         if self._pd is not None:
             return self._pd
-        st, T = self.st, 0.02
+        st, T = self.hw, 0.02
         kwcs = (st.value("experiment.kwc_0_5"), st.value("experiment.kwc_0_75"), st.value("experiment.kwc_1_0"))
         radius, n = st.value("experiment.circle_radius"), (3 if self.quick else int(st.value("experiment.runs")))
         horizon = max(tr.circle(radius, k, Ts=1.0, limits=LIMITS).info["t_end"] for k in kwcs)
@@ -265,7 +279,7 @@ class _Builder(ReportBuilder):
             for var, L in variants.items():
                 for ik, traj in enumerate(trajs):
                     for i in range(n):
-                        runs.append(Run(**g, sigma=st.sigma, seed=(2, i), latency_steps=L))
+                        runs.append(st.run(**g, sigma=st.sigma, seed=(2, i), latency_steps=L))
                         refs.append(traj)
                         keys.append((law, var, kwcs[ik]))
         res = st.simulate(refs, runs, T)
@@ -341,13 +355,13 @@ class _Builder(ReportBuilder):
 
     # ---- tuning (Ch. VI, Table IV) --------------------------------------------------------------
     def tuning(self) -> None:
-        """Ziegler-Nichols in simulation for the line and the spin, three plant/drive variants."""
-        st = self.st
+        """Ziegler-Nichols in simulation for the line and the spin, four drive variants."""
+        st = self.hw
         T = 1.0 / st.value("pid.f")
         line = tr.line(2.0, 1.0, Ts=1.0, limits=LIMITS)
         spin = tr.spin(2 * np.pi, 1.0, Ts=1.0, limits=LIMITS)
         motions = {"xy": (line, 0), "psi": (spin, 2)}
-        variants = {"force": ("force", 0), "backemf": ("voltage_open", 0), "backemf_delay": ("voltage_open", 1)}
+        variants = dict(TUNING_DRIVES, voltage=(self.hw.options.drive, 0))  # declared: this plant's drive
         found: dict = {}
         grids: dict = {}
         tail = 10.0
@@ -382,12 +396,13 @@ class _Builder(ReportBuilder):
         f = self.st.value("pid.f")
         zn = {k: (ziegler_nichols(K, P, f=f) if K is not None and np.isfinite(P) else None)
               for k, (K, P) in found.items()}
-        reason_force = ("with the forces exerted exactly (the thesis' simulation model) the computed-torque loop "
-                        "under P control is a sampled double integrator, unstable for every K_P > 0: no ultimate gain")
+        reason_exact = ("with the forces exerted exactly, or by voltages with the back-EMF compensated at the "
+                        "measured speeds, the computed-torque loop under P control is a sampled double "
+                        "integrator, unstable for every K_P > 0: no ultimate gain")
         for axis in ("xy", "psi"):
-            vals = {v: found[(axis, v)][0] for v in ("force", "backemf", "backemf_delay")}
+            vals = {v: found[(axis, v)][0] for v in TUNING_VARIANTS}
             self.entry(f"homer.table4.{axis}.Ku", vals, computation="tuning",
-                       note=reason_force if vals["force"] is None else "")
+                       note=reason_exact if vals["voltage"] is None else "")
             for g in ("Kp", "Ki", "Kd"):
                 self.entry(f"homer.table4.{axis}.{g}",
                            {v: (getattr(zn[(axis, v)], g) if zn[(axis, v)] else None) for v in vals},
@@ -395,7 +410,7 @@ class _Builder(ReportBuilder):
                            note="eq. 6.11 applied to the simulated K_U, P_U (the thesis then tweaked manually)")
         self.entry("homer.pid.P_U", {v: max((found[(a, v)][1] for a in ("xy", "psi")), default=None)
                                      if all(found[(a, v)][0] is not None for a in ("xy", "psi")) else None
-                                     for v in ("force", "backemf", "backemf_delay")}, computation="tuning",
+                                     for v in TUNING_VARIANTS}, computation="tuning",
                    group="table4",
                    note="longest of the two motions' periods at K_U")
         lines = ["| motion | variant | K_U [1/s^2] | P_U [s] | K_P | K_I | K_D | 2 pi / sqrt(K_U) [s] |",
@@ -410,7 +425,9 @@ class _Builder(ReportBuilder):
             "50 Hz, no noise) stops decaying: K_U is where the growth rate measured over the 6 s at rest crosses "
             "zero (nested grids), P_U the oscillation period there, then eq. 6.11 with f = 50 Hz "
             "(runtime.control.ziegler_nichols).\n\n"
-            "* `force` (the thesis' simulation model, default): the computed-torque law cancels the dynamics, so with "
+            "* `voltage` (the hardware's drive, declared) and `force` (the thesis' simulation model): the "
+            "computed-torque law cancels the dynamics (the voltage drive compensates the back-EMF at the measured "
+            "speeds), so with "
             "K_D = 0 the error obeys e'' = -K_P e sampled with a zero-order hold: the closed-loop poles satisfy "
             "z^2 + (K_P T^2/2 - 2) z + 1 + K_P T^2/2 = 0, whose product 1 + K_P T^2/2 exceeds 1 for every K_P > 0. "
             "There is no positive ultimate gain; the thesis' K_U needs damping the model does not have.\n"
@@ -426,7 +443,7 @@ class _Builder(ReportBuilder):
                               ncols=2, width=5.2, height=3.6)
         top = 3.0
         for a, axis in zip(ax, ("xy", "psi")):
-            for iv, var in enumerate(("force", "backemf", "backemf_delay")):
+            for iv, var in enumerate(TUNING_VARIANTS):
                 g, r = grids[(axis, var)]
                 fin = np.isfinite(r)
                 a.semilogx(g[fin], r[fin], "o-", ms=3, color=f"C{iv}", label=var)
@@ -445,7 +462,7 @@ class _Builder(ReportBuilder):
     # ---- frequency analysis (Ch. VII) -----------------------------------------------------------
     def frequency(self) -> None:
         """Figs. 20 and 21: RMS over runs of the maximum error vs frequency and amplitude."""
-        st = self.st
+        st = self.hw
         T = 1.0 / st.value("pid.f")
         kwc = st.value("freq.kwc")
         n = 2 if self.quick else int(st.value("freq.runs"))
@@ -476,7 +493,7 @@ class _Builder(ReportBuilder):
                 traj = make(length, kwc, perturbation=pert, t=grid, limits=LIMITS)
                 for i in range(n):
                     trajs.append(traj)
-                    runs.append(Run(**gains, sigma=st.sigma, seed=(3, i)))
+                    runs.append(st.run(**gains, sigma=st.sigma, seed=(3, i)))
                     keys.append(case)
             res = st.simulate(trajs, runs, T)
             for case in cases:
@@ -539,6 +556,33 @@ class _Builder(ReportBuilder):
             "above f = sqrt(a_max / A) / (2 pi) (0.43 Hz for the spin at A = 0.02 rad): the anomaly the thesis "
             "attributes to the truncation (Ch. VII) is reproduced in kind, at a lower frequency."))
 
+    # ---- plant options --------------------------------------------------------------------------
+    def plant_options(self, options: Sequence[PlantOptions] = OPTION_SWEEP,
+                      parts: Sequence[str] = ("pd", "pid", "tuning", "frequency")) -> dict:
+        """What each plant option does to each number of the hardware chapters (full report only).
+
+        Every option set reruns the parts on its plant into a scratch report; the table lists the
+        declared variant's value of each entry and whether the verdict rule passes it. Nothing here
+        is scored: the options' magnitudes are not in the thesis.
+        """
+        if self.quick and options is OPTION_SWEEP:
+            self.rep.add_section("Plant options", "Not run in the quick report (`--only plant_options` without "
+                                 "`--quick` shows what each option does to each number).")
+            return {}
+        table: dict[str, dict[str, Any]] = {}
+        for opt in options:
+            from runtime.report import Report
+
+            scratch = Report("homer", opt.label)
+            b = _Builder(self.st, self.quick, scratch, self.out, hardware=opt)
+            for part in parts:
+                getattr(b, part)()
+            scratch.finalize()
+            table[opt.label] = {e.id: e for e in scratch.entries}
+        self.rep.add_section("Plant options (not scored)", _options_markdown(table))
+        self.rep.extra["plant_options"] = {lab: {i: e.ours() for i, e in ents.items()} for lab, ents in table.items()}
+        return table
+
     # ---- EKF ------------------------------------------------------------------------------------
     def ekf(self) -> None:
         """The latency study of :mod:`runtime.studies.homer.ekf`."""
@@ -560,6 +604,26 @@ def _trace(res: Results) -> dict[str, np.ndarray]:
     if res.trace is None:
         raise ValueError("the simulation was run without trace=True: no trace to read")
     return res.trace
+
+
+def _options_markdown(table: dict[str, dict[str, Any]]) -> str:
+    """Entries as rows, option sets as columns: value and verdict mark (+ passes, - does not)."""
+    labels = list(table)
+    ids = list(next(iter(table.values()))) if table else []
+    lines = ["| number | thesis | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+    for i in ids:
+        e0 = table[labels[0]][i]
+        cells = []
+        for lab in labels:
+            e = table[lab][i]
+            mark = {"reproduced": "+", "differs": "-"}.get(e.verdict, "")
+            v = e.ours()
+            cells.append(("-" if v is None else f"{v:.4g}") + f" {mark}")
+        thesis = "-" if e0.thesis is None else f"{e0.relation} {e0.printed or e0.thesis}"
+        lines.append(f"| `{i}` | {thesis} | " + " | ".join(cells) + " |")
+    return ("The hardware chapters' numbers on plants with the options of runtime.studies.homer.plant "
+            "(declared variant of each computation; + the verdict rule passes it, - it does not). The "
+            "first column is the plant the report scores.\n\n" + "\n".join(lines))
 
 
 def _knee(f: np.ndarray, e: np.ndarray, base: float) -> float | None:
@@ -720,8 +784,11 @@ is the computation's declared variant (above):
 | Fig. 6 | latency model: `stamped` (late pose vs the reference at its stamp), `current_reference`, \
 `all_late` (caster encoders late too) |
 | Figs. 10-17 | `no_latency` (the EKF predicts to the control time), `latency_0_24` (0.24 s, stamped, no compensation) |
-| Table IV | drive: `force` (forces exerted as commanded, the thesis' simulation), `backemf` (voltages \
-without back-EMF compensation: viscous drag), `backemf_delay` (and one 50 Hz period of latency) |
+| Table IV | drive: `voltage` (eq. 2.43 voltages at the measured speeds, the hardware), `force` (forces \
+exerted as commanded, the thesis' simulation), `backemf` (voltages without back-EMF compensation: viscous \
+drag), `backemf_delay` (and one 50 Hz period of latency) |
+| plant options | :mod:`runtime.studies.homer.plant`: drive, rolling resistance, floor slope, caster \
+encoder counts; none in the scored numbers beyond the hardware drive (part `plant_options`) |
 | Fig. 21 | truncation: `naive` (acceleration clipped only, as the thesis' experiments), `consistent` \
 (clipped and integrated, the fix the thesis proposes) |
 """

@@ -14,11 +14,13 @@ from runtime import trajectories as tr
 from runtime.closed_loop import Backend, ClosedLoop, Results, Run
 from runtime.model import GeneratedModel, load
 
+from .plant import SIMULATION, PlantOptions, disturbance_function
+
 if TYPE_CHECKING:
     from runtime.parallel import Parallel
 
 THESIS_FILE = Path(__file__).resolve().parent / "thesis.json"
-PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf")
+PARTS = ("robustness", "pd", "pid", "tuning", "frequency", "ekf", "plant_options")
 GROUPS = ((0, 1), (2,))          # position (x, y) and orientation (psi) error norms
 MASS_KEYS = ("m1", "m2", "I", "J")
 WORKSPACE = 0.1                  # m / rad: a larger true error (10x the targets) leaves the workspace
@@ -98,10 +100,14 @@ class HomerStudy:
         Compiled loop (default) or the SX virtual machine (tests).
     cache : path, optional
         Folder of compiled functions.
+    options : PlantOptions
+        What the plant adds to the simulation model (:mod:`runtime.studies.homer.plant`); the
+        drive is applied by :meth:`run`.
     """
 
     backend: Backend = "c"
     cache: Path | str | None = None
+    options: PlantOptions = SIMULATION
     model: GeneratedModel = field(init=False)
     loop: ClosedLoop = field(init=False)
     thesis: dict = field(init=False)
@@ -111,8 +117,26 @@ class HomerStudy:
 
         self.model = load("homer")
         self.loop = ClosedLoop(self.model, substeps=4, max_latency_steps=12, law="pid",
-                               error_groups=GROUPS, backend=self.backend, cache=self.cache)
+                               error_groups=GROUPS, backend=self.backend, cache=self.cache,
+                               disturbance=disturbance_function(self.model, self.options),
+                               encoder_quantum=self.options.encoder_quantum)
         self.thesis = load_thesis(THESIS_FILE)
+
+    def with_options(self, options: PlantOptions) -> "HomerStudy":
+        """The same study on a plant with other options (shares the loop when it can)."""
+        if options == self.options:
+            return self
+        other = HomerStudy(backend=self.backend, cache=self.cache, options=options)
+        same_loop = (not options.needs_disturbance and not self.options.needs_disturbance
+                     and options.encoder_quantum == self.options.encoder_quantum)
+        if same_loop:  # the drive is a run constant: one compiled step serves both
+            other.loop = self.loop
+        return other
+
+    def run(self, **kw) -> Run:
+        """A :class:`Run` with this plant's drive (unless given)."""
+        kw.setdefault("drive", self.options.drive)
+        return Run(**kw)
 
     def value(self, key: str) -> float:
         """A thesis number by id (without the ``homer.`` prefix)."""
