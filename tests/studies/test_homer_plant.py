@@ -95,3 +95,21 @@ def test_quantized_encoders_are_on_the_grid(homer):
     assert np.allclose(out[3:] * 0.02 / d, np.round(out[3:] * 0.02 / d))
     with pytest.raises(ValueError, match="encoder_quantum"):
         ClosedLoop(homer, backend="sx", encoder_quantum=-1.0)
+
+
+@pytest.mark.slow
+def test_plant_options_part_shows_each_option_without_scoring(tmp_path):
+    import runtime.studies.homer.report as HR
+    from runtime.report import Report
+    from runtime.studies.homer.setup import HomerStudy
+
+    rep = Report("homer", "t")
+    b = HR._Builder(HomerStudy(backend="sx"), True, rep, tmp_path)
+    opts = (HARDWARE, HARDWARE.replace(rolling_resistance=0.01))
+    table = b.plant_options(options=opts, parts=("pd",))
+    assert not rep.entries                                  # shown, not scored
+    a, f = (table[o.label]["homer.fig10.pd.position_error.max"].ours() for o in opts)
+    assert f > 2 * a                                        # the friction force shows in the error
+    assert rep.sections[-1][0] == "Plant options (not scored)" and "mu=0.01" in rep.sections[-1][1]
+    b.quick = True
+    assert b.plant_options() == {} and "Not run in the quick report" in rep.sections[-1][1]

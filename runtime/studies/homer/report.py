@@ -557,7 +557,7 @@ class _Builder(ReportBuilder):
             "attributes to the truncation (Ch. VII) is reproduced in kind, at a lower frequency."))
 
     # ---- plant options --------------------------------------------------------------------------
-    def plant_options(self, options: Sequence[PlantOptions] = OPTION_SWEEP,
+    def plant_options(self, options: Sequence[PlantOptions] | None = None,
                       parts: Sequence[str] = ("pd", "pid", "tuning", "frequency")) -> dict:
         """What each plant option does to each number of the hardware chapters (full report only).
 
@@ -565,10 +565,12 @@ class _Builder(ReportBuilder):
         declared variant's value of each entry and whether the verdict rule passes it. Nothing here
         is scored: the options' magnitudes are not in the thesis.
         """
-        if self.quick and options is OPTION_SWEEP:
-            self.rep.add_section("Plant options", "Not run in the quick report (`--only plant_options` without "
-                                 "`--quick` shows what each option does to each number).")
-            return {}
+        if options is None:
+            if self.quick:
+                self.rep.add_section("Plant options", "Not run in the quick report (`--only plant_options` "
+                                     "without `--quick` shows what each option does to each number).")
+                return {}
+            options = OPTION_SWEEP
         table: dict[str, dict[str, Any]] = {}
         for opt in options:
             from runtime.report import Report
@@ -619,7 +621,7 @@ def _options_markdown(table: dict[str, dict[str, Any]]) -> str:
             mark = {"reproduced": "+", "differs": "-"}.get(e.verdict, "")
             v = e.ours()
             cells.append(("-" if v is None else f"{v:.4g}") + f" {mark}")
-        thesis = "-" if e0.thesis is None else f"{e0.relation} {e0.printed or e0.thesis}"
+        thesis = "-" if e0.thesis is None else f"{e0.relation} {e0.thesis:.4g}"
         lines.append(f"| `{i}` | {thesis} | " + " | ".join(cells) + " |")
     return ("The hardware chapters' numbers on plants with the options of runtime.studies.homer.plant "
             "(declared variant of each computation; + the verdict rule passes it, - it does not). The "
