@@ -407,3 +407,11 @@ def test_kalman_sweep_in_blocks_equals_one_batch_on_any_executor(st, dask_cluste
     assert np.array_equal(local.failed, whole.failed)
     far = st.kalman(c, s, case=case, parallel=Parallel(dask_cluster, progress=False))
     assert np.array_equal(far.std, local.std) and np.array_equal(far.xdot, local.xdot)
+
+
+def test_singularity_is_the_scans_drop_not_the_one_nearest_the_answer(tmp_path, monkeypatch):
+    """With two rank drops in the scan, none is picked (the thesis' 0.8297 m must not choose)."""
+    monkeypatch.setattr(L.Leonard, "observability_drops", lambda self, *a, **kw: [0.5, 0.8297])
+    rep = L.run_report(tmp_path, quick=True, only="structure")
+    e = {x.id: x for x in rep.entries}["singularity.L_S"]
+    assert e.ours() is None and e.verdict == "differs" and "2 drops in the scan: 0.5000, 0.8297" in e.note
