@@ -699,12 +699,13 @@ def _experiment_markdown(ex: dict) -> str:
                 lines.append(f"| {law.upper()} | {var} | {k:g} | {ex['n']} | " + " | ".join(cells)
                              + f" | {d['diverged']} |")
     return ("Mean +- std over the runs of the per-run maximum error (simulated; PD K_P 28, K_D 1; PID Table IV; "
-            "50 Hz; Table II noise; nominal plant).\n\n" + "\n".join(lines) + "\n\n"
+            "50 Hz; Table II noise; nominal plant, voltage drive).\n\n" + "\n".join(lines) + "\n\n"
             "Without latency the model is exact, so the only error sources are the measurement noise and the "
             "sampling: the errors barely depend on the KWC, and the PID, with higher gains (K_P 53-66 against 28, "
             "K_D 4-5 against 1), passes more noise than the PD. The thesis' hardware errors came mostly from "
             "constant disturbances (floor slope, unmodelled friction: Ch. V-VI) that the integral term removes; "
-            "they are not in the model, so the PID/PD ratios of Figs. 14-16 are not expected here. With 0.24 s "
+            "they are not in the scored model, so the PID/PD ratios of Figs. 14-16 are not expected here (the plant "
+            "options part shows them with rolling resistance or a floor slope). With 0.24 s "
             "of uncompensated latency the hardware gains are unstable (every run diverges): the onboard EKF's "
             "prediction to the control time is what makes them usable (EKF part).")
 

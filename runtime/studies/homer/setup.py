@@ -84,7 +84,10 @@ ASSUMPTIONS = """\
 * Start: at rest on the reference's first pose, casters aligned with the initial acceleration of
   their pivots; 2 s simulated at rest after the reference ends.
 * Ch. V-VII experiments (simulated): 50 Hz controller (the hardware's f), Table II noise, no
-  latency (the onboard EKF predicts to the control time; the EKF part tests that), nominal plant.
+  latency (the onboard EKF predicts to the control time; the EKF part tests that), nominal plant;
+  the motors get the voltages of eq. 2.43 at the speeds the controller knows (the hardware's
+  drive, Ch. II.D, VI.B). Friction, floor slope and encoder resolution, which the thesis names
+  but does not quantify, are plant options (runtime.studies.homer.plant), off in the scored runs.
   The integral of the PID law is the sum of the 50 Hz samples (K_I as in eq. 6.11).
 """
 
