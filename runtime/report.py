@@ -658,7 +658,7 @@ def _md_table(members: list[Entry]) -> str:
 
 
 def _md_checks(checks: list[Entry]) -> str:
-    rows = ["| id | baseline | ours | verdict | baseline / bound from | other variants | note |",
+    rows = ["| id | bound or baseline | ours | verdict | where it comes from | other variants | note |",
             "|" + "---|" * 7]
     for e in checks:
         rows.append("| " + " | ".join([

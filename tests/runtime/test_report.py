@@ -221,7 +221,7 @@ def test_write_produces_markdown_json_and_png(tmp_path):
     assert "Verdict rules" in head and "2 reproduced (independent), 1 reproduced (fitted), 2 differs" in head
     assert "2 checks: 1 hold, 1 fail" in head
     assert "| `t.two` | 2 m | 1.5 | -25.0% | differs | `b` 2.02 |" in md
-    assert "## Checks (not reproductions)" in md and "| `c.bound` | <= 24 | 25 | fails | by construction |" in md
+    assert "## Checks (not reproductions)" in md and "| bound or baseline |" in md and "| `c.bound` | <= 24 | 25 | fails | by construction |" in md
     assert "| loop | `a` | the text names it | `u.` |" in md
     assert "![fig_a](fig_a.png)" in md and "## Notes" in md
     text = rep.summary()
