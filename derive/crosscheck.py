@@ -4,8 +4,13 @@ For every input mode, at random states (on the constraint manifold), random inpu
 random parameter sets, the constrained accelerations of every pair of methods, the
 reaction forces of Newton-Euler and Lagrange, and Kane's reduced (independent-speed)
 equations against Lagrange's projected onto the same speeds must agree to ``tol``
-(relative). A failure raises :class:`CrossCheckError` naming the model, the pair, the
-quantity and the residual.
+(relative). Each method's accelerations must also satisfy the power balance
+``dT/dt = P``, with ``T`` the bodies' kinetic energy and ``P`` the power of the loads (and
+gravity) at their points (the constraint forces do no work on the manifold): a check per method
+that goes through no other method's equations. (``A qdd + Adot qd = 0`` is recorded too, but
+every method appends the same differentiated constraint rows, so it only checks the linear
+solve.) A failure raises :class:`CrossCheckError` naming the model, the pair, the quantity and
+the residual.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import sympy as sp
 
-from .equations import Equations, Symbols, sample_states, solve_numeric, system_function
+from .equations import Equations, Symbols, mode_loads, sample_states, set_velocities, solve_numeric, system_function
 from .model import Model, ModelError
 
 if TYPE_CHECKING:
@@ -82,9 +87,12 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
             results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals, cfun)
             if n <= SYMBOLIC_MAX_COORDINATES and signals is None:
                 results += _reduced_symbolic(model, eqs["lagrange"], eqs["kane"], mode)
+        power = _power_function(model, mode, eqs, signals)
         for meth in eqs:
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
                                       _constraint_residual(model, states, sol[meth], cfun)))
+            results.append(PairResult(mode, f"{meth}~energy", "power balance dT/dt = P",
+                                      _power_residual(model, power, states, u_values, sol[meth])))
     for r in results:
         if not r.residual <= tol:
             raise CrossCheckError(f"cross-check failed for model {model.name!r}, mode {r.mode!r}: "
@@ -119,6 +127,50 @@ def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray]
     for s, z in zip(states, sol):
         Am, b = (np.asarray(v, dtype=float) for v in f(s["q"], s["qd"], [s["p"][p] for p in model.param_symbols]))
         worst = max(worst, _rel(Am @ z[:len(model.q)], -b.ravel()))
+    return worst
+
+
+def _power_function(model: Model, mode: str, eqs: dict[str, Equations], signals):
+    """``(q, qd, qdd, u, p) -> (dT/dq, dT/dqd, P)``: kinetic energy gradients and the loads' power.
+
+    SymPy route: ``T`` from the bodies, ``P`` the loads' forces dotted with their points' inertial
+    velocities plus their torques dotted with their bodies' angular velocities (a load may depend
+    on the accelerations, e.g. a motor's rotor inertia: the method's own are used). CasADi route:
+    ``T`` of the kinematics and ``P = qd . Q`` with the loads' and gravity's generalized forces,
+    shared by the methods, so the balance tests each method's inertial side against ``T``.
+    """
+    if signals is not None:
+        import casadi as ca
+
+        sx, sig = next(e for e in eqs.values() if e.sx and "T" in e.sx).sx, signals
+        u = sig.u[mode]
+        Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
+        f = ca.Function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
+                        [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), ca.dot(sig.qd, Q)])
+        return lambda *args: [v.full() for v in f(*args)]
+    from .methods.lagrange import kinetic_energy
+
+    sym = Symbols.of(model)
+    set_velocities(model)
+    P = sp.S.Zero
+    for kind, point, vec, body in mode_loads(model, mode):
+        w = point.vel(model.frame) if kind == "force" else model.body_named(body).frame.ang_vel_in(model.frame)
+        P += vec.dot(w)
+    T = sp.Matrix([sym.plain(model, kinetic_energy(model))])
+    inputs = next(iter(eqs.values())).inputs
+    return sp.lambdify([sym.q, sym.qd, sym.qdd, inputs, model.param_symbols],
+                       [T.jacobian(sym.q), T.jacobian(sym.qd), sym.plain(model, P)], "numpy")
+
+
+def _power_residual(model: Model, f, states: list[dict], u_values: list, sol: list[np.ndarray]) -> float:
+    """|dT/dq qd + dT/dqd qdd - P| relative to the largest of the three terms (at least 1)."""
+    n, worst = len(model.q), 0.0
+    for s, u, z in zip(states, u_values, sol):
+        gq, gqd, P = f(s["q"], s["qd"], z[:n], u, [s["p"][p] for p in model.param_symbols])
+        a = float(np.asarray(gq, dtype=float).ravel() @ np.asarray(s["qd"], dtype=float).ravel())
+        b = float(np.asarray(gqd, dtype=float).ravel() @ z[:n])
+        P = float(np.asarray(P, dtype=float).ravel()[0])
+        worst = max(worst, abs(a + b - P) / max(abs(a), abs(b), abs(P), 1.0))
     return worst
 
 

@@ -41,6 +41,26 @@ def test_crosscheck_fails_loudly_on_a_wrong_method(leonard_derivation):
         crosscheck(d.model, eqs, samples=20)
 
 
+def test_power_balance_catches_a_wrong_method_alone(leonard_derivation):
+    """A bias error in one method breaks its own power balance dT/dt = P, with no other method
+    consulted, while A qdd + Adot qd (the same appended rows in every method) still holds."""
+    from derive.crosscheck import _constraint_functions, _constraint_residual, _power_function, _power_residual
+
+    d = leonard_derivation
+    md = d.model
+    good = d.equations[("kane", "torque")]
+    rhs = sp.Matrix(good.rhs)
+    rhs[0] = rhs[0] + sp.Symbol(Symbols.of(md).qd[0].name, real=True)  # a stray velocity term in one row
+    bad = type(good)(good.method, good.mode, good.n, good.m, good.matrix, rhs, good.inputs, good.pieces)
+    states = sample_states(md, np.random.default_rng(3), 20)
+    u = [np.random.default_rng(4).normal(scale=3, size=len(good.inputs)) for _ in states]
+    f = _power_function(md, "torque", {"kane": good}, None)
+    ok, wrong = (solve_numeric(md, e, states, u) for e in (good, bad))
+    assert _power_residual(md, f, states, u, ok) < 1e-12
+    assert _power_residual(md, f, states, u, wrong) > 1e-3
+    assert _constraint_residual(md, states, wrong, _constraint_functions(md, None)) < 1e-12
+
+
 def test_accelerations_and_constraint_force_equal_eqs_12_13_14(leonard_derivation):
     """Each method's qdd and its multiplier (F_N of eq. 13 = C.29) equal the thesis' closed form."""
     d = leonard_derivation

@@ -69,6 +69,8 @@ def test_three_methods_agree_on_a_rolling_disc(holonomic, products):
     assert not d.skipped, d.skipped
     qdd = {r.pair for r in d.residuals if r.quantity == "qdd"}
     assert qdd == {"kane~lagrange", "kane~newton_euler", "lagrange~newton_euler"}
+    power = {r.pair for r in d.residuals if r.quantity == "power balance dT/dt = P"}
+    assert power == {"kane~energy", "lagrange~energy", "newton_euler~energy"}   # per method
     assert max(r.residual for r in d.residuals) < 1e-10
 
 
