@@ -1,4 +1,4 @@
-"""The three quick reports end to end: their numbers, verdicts and counts are the recorded ones,
+"""The quick reports end to end: their numbers, verdicts and counts are the recorded ones,
 and they follow the verdict rules.
 
 ``data/quick_report_values.json`` holds, per study, every entry's values (all variants), its

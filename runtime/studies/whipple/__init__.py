@@ -83,9 +83,9 @@ def _eigenvalues(model, rep, quick: bool) -> None:
     speeds = np.linspace(0.0, 10.0, 51 if quick else 201)
     ev = eigenvalues(model, speeds)
     weave, capsize = stability_bounds(model)
-    for ident, val, ref in (("weave_speed", weave, 4.292382536), ("capsize_speed", capsize, 6.024262015)):
-        rep.add(Entry(id=ident, values={"generated": val}, default="generated", thesis=ref, unit="m/s", where=WHERE,
-                      group="speeds", rtol=1e-8))
+    for ident, val, printed in (("weave_speed", weave, "4.292382536"), ("capsize_speed", capsize, "6.024262015")):
+        rep.add(Entry(id=ident, values={"generated": val}, default="generated", thesis=float(printed),
+                      printed=printed, unit="m/s", where=WHERE, group="speeds", rtol=1e-8))
     fig, ax = new_figure()
     ax.plot(speeds, ev.real, "k.", ms=2.5)
     ax.plot(speeds, np.abs(ev.imag), ".", color="0.6", ms=2.0)
@@ -141,10 +141,12 @@ def _simulation(model, rep, quick: bool) -> None:
     rep.add(Entry(id="lean_3mps_grows", values={"generated": growth3}, default="generated", thesis=1.0,
                   relation=">", where="weave unstable at 3 m/s", group="simulation",
                   note="ratio of the lean envelope in the last quarter of the run to the first"))
-    rep.add(Entry(id="constraint_residual", values={"generated": worst}, default="generated", thesis=1e-9,
-                  relation="<", where="holonomic and nonholonomic, all runs", group="simulation"))
-    rep.add(Entry(id="energy_drift", values={"generated": drift}, default="generated", thesis=1e-9,
-                  relation="<", where="relative change of T + V while coasting", group="simulation"))
+    rep.add(Entry(id="constraint_residual", values={"generated": worst}, default="generated", kind="check",
+                  baseline=1e-9, relation="<", group="simulation",
+                  where="bound of ours: holonomic and nonholonomic residuals, all runs (not a published number)"))
+    rep.add(Entry(id="energy_drift", values={"generated": drift}, default="generated", kind="check",
+                  baseline=1e-9, relation="<", group="simulation",
+                  where="bound of ours: relative change of T + V while coasting (not a published number)"))
 
 
 def envelope_ratio(run: dict) -> float:
