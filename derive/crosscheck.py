@@ -142,7 +142,8 @@ def _power_function(model: Model, mode: str, eqs: dict[str, Equations], signals)
     if signals is not None:
         import casadi as ca
 
-        sx, sig = next(e for e in eqs.values() if e.sx and "T" in e.sx).sx, signals
+        sx: dict = next(e.sx for e in eqs.values() if e.sx and "T" in e.sx)
+        sig = signals
         u = sig.u[mode]
         Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
         f = ca.Function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],

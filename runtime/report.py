@@ -43,8 +43,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -344,7 +344,8 @@ class Entry:
         finite = {k: v for k, v in others.items() if v is not None}
         if not finite or self.thesis is None or self.relation not in ("=", "~"):
             return "no other variant passes it"
-        k = min(finite, key=lambda k: abs(finite[k] - self.thesis))
+        thesis = self.thesis
+        k = min(finite, key=lambda k: abs(finite[k] - thesis))
         return f"no other variant passes it (closest {_fmt(finite[k])}: `{k}`)"
 
     def to_json(self) -> dict[str, Any]:
@@ -586,7 +587,7 @@ class ReportBuilder:
         return self.rep.add(Entry(id=key, values=values, default=default, kind="check", baseline=baseline,
                                   relation=relation, where=where, computation=computation, **kw))
 
-    def figure(self, name: str, caption: str, ncols: int = 1, nrows: int = 1, **kw: Any):
+    def figure(self, name: str, caption: str, ncols: int = 1, nrows: int = 1, **kw: Any) -> tuple[Figure, Any]:
         """A new figure added to the report (see :func:`new_figure`)."""
         fig, ax = new_figure(ncols, nrows, **kw)
         self.rep.add_figure(name, fig, caption)

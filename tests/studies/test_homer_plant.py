@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from runtime.model import load
 from runtime.closed_loop import ClosedLoop, Run
-from runtime.studies.homer.plant import G, HARDWARE, PlantOptions, disturbance_function
+from runtime.model import load
+from runtime.studies.homer.plant import HARDWARE, G, PlantOptions, disturbance_function
 from runtime.studies.homer.setup import GROUPS
 
 Q = np.r_[0.1, -0.2, 0.3, 0.4, 1.0, 2.0]

@@ -446,7 +446,7 @@ def _entries(summ: dict, zj: dict) -> list[Entry]:
             note = (f"K_P={g.Kp:g}, K_D={g.Kd:g}; mean over {s['runs']} run(s) of the per-run maximum (std "
                     f"{s[f'{key}_std']:.2g}); {s['diverged']} EKF run(s) stopped as diverged (error > {DIVERGED}); "
                     + "; ".join(f"`{f}`: {LABELS[f]}" for f in LATE))
-            kw = dict(thesis=0.01, printed="0.01", relation="<", where=where)
+            kw: dict[str, Any] = dict(thesis=0.01, printed="0.01", relation="<", where=where)
             if g is ZERO_LATENCY_GAINS:  # the thesis retuned the gains for latency: no claim for these
                 kw = dict(kind="check", baseline=0.01, relation="<",
                           where="the 1 cm / 0.01 rad target with the zero-latency gains under 0.24 s latency "

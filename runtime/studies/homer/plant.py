@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import casadi as ca
 
@@ -85,7 +86,7 @@ class PlantOptions:
             parts.append(f"counts={self.caster_counts}")
         return ",".join(parts) or "simulation model"
 
-    def replace(self, **kw) -> "PlantOptions":
+    def replace(self, **kw: Any) -> PlantOptions:
         return replace(self, **kw)
 
     @property

@@ -16,6 +16,7 @@ from runtime.control import ziegler_nichols
 from runtime.parallel import Parallel
 from runtime.report import Computation, ReportBuilder
 
+from .plant import HARDWARE, PlantOptions
 from .robustness import (
     Combination,
     robustness_grid,
@@ -23,7 +24,6 @@ from .robustness import (
     robustness_run,
     runs_per_combination,
 )
-from .plant import HARDWARE, PlantOptions
 from .setup import (
     ASSUMPTIONS,
     GROUP_OF,
@@ -38,7 +38,6 @@ from .tuning import (
     oscillation_period,
     ultimate_gain,
 )
-
 
 # =========================================================================== the report
 COMPUTATIONS = (

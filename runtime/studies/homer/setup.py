@@ -125,7 +125,7 @@ class HomerStudy:
                                encoder_quantum=self.options.encoder_quantum)
         self.thesis = load_thesis(THESIS_FILE)
 
-    def with_options(self, options: PlantOptions) -> "HomerStudy":
+    def with_options(self, options: PlantOptions) -> HomerStudy:
         """The same study on a plant with other options (shares the loop when it can)."""
         if options == self.options:
             return self
@@ -136,7 +136,7 @@ class HomerStudy:
             other.loop = self.loop
         return other
 
-    def run(self, **kw) -> Run:
+    def run(self, **kw: Any) -> Run:
         """A :class:`Run` with this plant's drive (unless given)."""
         kw.setdefault("drive", self.options.drive)
         return Run(**kw)

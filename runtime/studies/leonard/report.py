@@ -189,11 +189,12 @@ class _Builder(ReportBuilder):
             d = drops[key]
             return (d[0] if len(d) == 1 else None), (f"; {len(d)} drops in the scan: "
                                                      + ", ".join(f"{x:.4f}" for x in d) if len(d) > 1 else "")
-        for key, fwd, kw in (("singularity.L_S", True, {}),
+        cases: tuple[tuple[str, bool, dict[str, Any]], ...] = (("singularity.L_S", True, {}),
                              ("singularity.L_S_backward", False, dict(
                                  thesis=0.8297, printed="0.8297", relation="=", unit="m",
                                  where="Section 4.2.2.1 ('valid in both senses of motion'), line 1211 "
-                                       "of the seed"))):
+                                       "of the seed")))
+        for key, fwd, kw in cases:
             value, more = sing((False, fwd, DEFAULT.name))
             self.entry(key, {DEFAULT.name: value}, note=f"the rank drop of the GPS-only observability "
                        f"matrix scanned over S from -2 to 3 m, torque model, C at the back, "
@@ -555,7 +556,7 @@ class _Builder(ReportBuilder):
         r0 = out[DEFAULT.name]
         self.entry("fig4_25.ts0_2.x", {n: float(np.max(r["rms"][:, x])) for n, r in out.items()},
                    computation="lqg_loop",
-                   note=f"nonlinear Monte Carlo, RMS cross-track error about zero, worst over C in "
+                   note="nonlinear Monte Carlo, RMS cross-track error about zero, worst over C in "
                         + ", ".join(f"{c:.3f}" for c in cs) + f" m; there (C = {cs[k]:.3f} m) the "
                         f"mean offset is {r0['mean'][k, x]:+.4f} m and the spread about it "
                         f"{r0['std'][k, x]:.4f} m")
