@@ -14,8 +14,8 @@ import scipy.optimize
 
 from runtime import ahp
 from runtime.parallel import Parallel
-from runtime.studies import OptionError
 from runtime.report import Computation, ReportBuilder, load_thesis
+from runtime.studies import OptionError
 
 from .monte_carlo import (
     MonteCarlo,
