@@ -20,6 +20,15 @@ steps; LTI stages, so no refactorization)
 Each C run is repeated ``--repeat`` times (times pooled: this is a shared machine; the lane
 change also shows each step's fastest repeat, i.e. the time without preemption). The
 largest input difference of C against Python is printed (both take the same OSQP steps).
+
+Where the time goes (both problems): the export compiled with ``-DMPC_PROFILE`` replays the
+same steps and reports its phases per step (``mpc_info.t_*_us``: linearization and the
+step's QP vectors; OSQP's data update, which refactorizes when the stage values changed;
+OSQP's solve), medians over the steps with the median ADMM iterations and the time per
+iteration. Beside them, OSQP's own timers in the Python run (the pip ``osqp`` library's
+``info.update_time`` and ``info.solve_time`` for the same QPs): an estimate, independent
+of the export, of what the solver alone needs per step. The target line compares the
+C median with the 60 us target and with that solver-only figure.
 Timings only; nothing here asserts.
 """
 
@@ -31,6 +40,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -56,6 +67,58 @@ def _stats(us: np.ndarray) -> dict:
     return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99))}
 
 
+def _osqp_timer_hook(mpc: LTVMPC) -> list:
+    """Record OSQP's own ``(update_time, solve_time, iter)`` of every solve of ``mpc``."""
+    record: list = []
+    solve = mpc._prob.solve
+
+    def timed(*args, **kwargs):
+        res = solve(*args, **kwargs)
+        record.append((res.info.update_time, res.info.solve_time, res.info.iter))
+        return res
+
+    mpc._prob.solve = timed
+    return record
+
+
+def _osqp_stats(record: list) -> dict:
+    """Medians of OSQP's own timers, first solve (setup, cold start) left out."""
+    a = np.array(record[1:], float)
+    upd, sol = 1e6 * a[:, 0], 1e6 * a[:, 1]
+    return {"update_us": float(np.median(upd)), "solve_us": float(np.median(sol)),
+            "total": _stats(upd + sol), "iterations": float(np.median(a[:, 2])),
+            "us_per_iteration": float(np.median(sol / a[:, 2]))}
+
+
+def _phase_stats(phases: np.ndarray, iterations: np.ndarray) -> dict:
+    """Medians of the profiled phases (us) over the steps after the first."""
+    lin, upd, sol = phases[1:].T
+    return {"linearize_us": float(np.median(lin)), "update_us": float(np.median(upd)),
+            "solve_us": float(np.median(sol)), "update_solve": _stats(upd + sol),
+            "iterations": float(np.median(iterations[1:])),
+            "us_per_iteration": float(np.median(sol / np.maximum(iterations[1:], 1)))}
+
+
+def _replay_rows(folder: Path, rows: np.ndarray, repeat: int, cflags: str,
+                 profile: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Build the export's ``mpc_replay`` and feed it ``rows`` (x then ref, one step a row)
+    ``repeat`` times: per-step times (us, pooled), the last run's inputs, iterations and
+    phase times (us; zero unless ``profile``)."""
+    cpp = "-DMPC_PROFILE" if profile else ""
+    subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={cflags}", f"CPPFLAGS={cpp}",
+                    "mpc_replay"], check=True, capture_output=True, text=True)
+    nu = int(re.search(r"#define MPC_NU (\d+)", (folder / "mpc.h").read_text()).group(1))
+    text = "\n".join(" ".join(repr(float(v)) for v in row) for row in rows)
+    us = []
+    for _ in range(repeat):
+        out = subprocess.run([str(folder / "mpc_replay")], input=text, check=True,
+                             capture_output=True, text=True).stdout.strip().splitlines()[:-2]
+        cols = np.array([[float(v) for v in line.split()] for line in out])
+        us += list(1e-3 * cols[:, nu + 7])
+    return (np.array(us), cols[:, :nu], cols[:, nu + 2].astype(int),
+            1e-3 * cols[:, nu + 8:nu + 11])
+
+
 def lane_change(horizon: int, repeat: int, cflags: str, work: Path) -> dict:
     """C example and Python controller on the lane change with ``horizon`` stages."""
     build = work / f"lane_h{horizon}"
@@ -70,40 +133,45 @@ def lane_change(horizon: int, repeat: int, cflags: str, work: Path) -> dict:
         rows = [line.split() for line in lines[:-2]]
         c_us.append([float(r[-1]) for r in rows])
         u_c = np.array([[float(v) for v in r[8:10]] for r in rows])
+        z_c = np.array([[float(v) for v in r[3:8]] for r in rows])
         summary = json.loads(lines[-1])
     model = load("leonard")
     ref = S.leonard_reference(model, "lane_change", LANE_STEPS + horizon + 1)
     plant = rk4_step(S.leonard_dynamics(model), S.LEONARD_TS, 10)
-    py_us = []
+    py_us: list = []
     for _ in range(max(1, repeat // 2)):
-        res = run_closed_loop(S.leonard_mpc(model, horizon, jit=True), plant, ref.x[0], LANE_STEPS,
-                              ref.x, ref.u)
+        mpc = S.leonard_mpc(model, horizon, jit=True)
+        mpc.setup(ref.x[0], ref.x[:horizon + 1], ref.u[:horizon])
+        record = _osqp_timer_hook(mpc)
+        res = run_closed_loop(mpc, plant, ref.x[0], LANE_STEPS, ref.x, ref.u)
         py_us += list(1e6 * res.step_time[1:])
+    # the same steps again through the profiled replay of a copy of the example's export
+    profiled = work / f"lane_h{horizon}_profiled"
+    shutil.copytree(build / "controller", profiled, dirs_exist_ok=True)
+    windows = np.array([np.concatenate([ref.x[k:k + horizon + 1].ravel(),
+                                        ref.u[k:k + horizon].ravel()]) for k in range(LANE_STEPS)])
+    _, _, iters, phases = _replay_rows(profiled, np.hstack([z_c, windows]), 1, cflags,
+                                       profile=True)
     c_us = np.array(c_us)  # (repeat, steps)
     return {"horizon": horizon, "c": _stats(c_us.ravel()), "c_min": _stats(c_us.min(axis=0)),
-            "python": _stats(np.array(py_us)),
+            "python": _stats(np.array(py_us)), "c_phases": _phase_stats(phases, iters),
+            "osqp_library": _osqp_stats(record),
             "max_cross_track_m": summary["max_cross_track_m"],
             "max_u_difference": float(np.abs(u_c - res.u).max())}
 
 
 def _replay_times(mpc: LTVMPC, X: np.ndarray, x_ref: np.ndarray, folder: Path, repeat: int,
-                  cflags: str) -> tuple[np.ndarray, np.ndarray]:
-    """Export ``mpc`` (set up at ``X[0]``), replay the states ``repeat`` times: (us, u)."""
+                  cflags: str) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Export ``mpc`` (set up at ``X[0]``), replay the states ``repeat`` times: (us, u,
+    phases of a profiled replay)."""
     horizon, nu = mpc.layout.N, mpc.layout.nu
     mpc.setup(X[0], x_ref)
     export_c(mpc, folder)
-    subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={cflags}", "mpc_replay"],
-                   check=True, capture_output=True, text=True)
     ref = np.concatenate([np.tile(x_ref, horizon + 1), np.zeros(horizon * nu)])
-    text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate([x, ref])) for x in X)
-    us, u = [], None
-    for _ in range(repeat):
-        out = subprocess.run([str(folder / "mpc_replay")], input=text, check=True,
-                             capture_output=True, text=True).stdout.strip().splitlines()[:-2]
-        rows = [line.split() for line in out]
-        us += [1e-3 * float(r[-1]) for r in rows]
-        u = np.array([[float(v) for v in r[:nu]] for r in rows])
-    return np.array(us), u
+    rows = np.hstack([X, np.tile(ref, (len(X), 1))])
+    us, u, _, _ = _replay_rows(folder, rows, repeat, cflags)
+    _, _, iters, phases = _replay_rows(folder, rows, 1, cflags, profile=True)
+    return us, u, _phase_stats(phases, iters)
 
 
 def linear_problem(horizon: int, repeat: int, cflags: str, work: Path, with_do_mpc: bool) -> dict:
@@ -120,9 +188,10 @@ def linear_problem(horizon: int, repeat: int, cflags: str, work: Path, with_do_m
                                                + ca.mtimes(ca.DM(prob.G), u)])
     s = MPCSettings(horizon=int(horizon), Ts=prob.Ts, Q=prob.Q, R=prob.R, u_min=-prob.u_max,
                     u_max=prob.u_max, eps_abs=B.EPS, eps_rel=B.EPS, jit=False)
-    c_us, u_c = _replay_times(LTVMPC(f, s), ours.x[:-1], np.zeros(prob.nx),
-                              work / f"linear_h{horizon}", repeat, cflags)
-    return {"horizon": horizon, "c": _stats(c_us), "python": _stats(1e6 * ours.times),
+    c_us, u_c, phases = _replay_times(LTVMPC(f, s), ours.x[:-1], np.zeros(prob.nx),
+                                      work / f"linear_h{horizon}", repeat, cflags)
+    return {"horizon": horizon, "c": _stats(c_us), "c_phases": phases,
+            "python": _stats(1e6 * ours.times),
             "casadi_osqp": _stats(1e6 * cas.times),
             "do_mpc": _stats(1e6 * dmp.times) if dmp else None,
             "max_u_difference": float(np.abs(u_c - ours.u).max())}
@@ -149,12 +218,37 @@ def _print(lane: list[dict], lin: list[dict]) -> None:
     for r in lin:
         print(f"{r['horizon']:>7} | {_cell(r['c'])} | {_cell(r['python'])} | "
               f"{_cell(r['casadi_osqp'])} | {_cell(r['do_mpc'])} | {r['max_u_difference']:12.2e}")
+    _print_phases(lane, lin)
     row = next((r for r in lane if r["horizon"] == 50), None)
     for key, label in (("c", "pooled"), ("c_min", "per-step min")) if row else ():
         med, p99 = row[key]["median_us"], row[key]["p99_us"]
         print(f"target (horizon 50, lane change, C, {label}): median {med:.1f} us ("
               f"{'under' if med < 60 else 'OVER'} 60 us), p99 {p99 / med:.2f}x the median ("
               f"{'under' if p99 < 2 * med else 'OVER'} 2x)")
+    if row:
+        c_qp = row["c_phases"]["update_solve"]["median_us"]
+        lib = row["osqp_library"]["total"]["median_us"]
+        print(f"solver alone at horizon 50 (lane change, median per step): OSQP update + solve "
+              f"{c_qp:.1f} us in the exported C, {lib:.1f} us in OSQP's own library timers "
+              f"({'under' if max(c_qp, lib) < 60 else 'already over'} the 60 us target "
+              "before any linearization)")
+
+
+def _print_phases(lane: list[dict], lin: list[dict]) -> None:
+    print("\nWhere the time goes (profiled C replay, medians over the steps, us)")
+    print(f"{'problem':>12} {'horizon':>7} | {'linearize':>9} | {'update':>8} | {'solve':>8} | "
+          f"{'iterations':>10} | {'us/iter':>7} | OSQP library: update + solve (us/iter)")
+    for name, rows in (("lane change", lane), ("linear", lin)):
+        for r in rows:
+            ph, lib = r["c_phases"], r.get("osqp_library")
+            tail = (f"{lib['update_us']:7.1f} + {lib['solve_us']:7.1f} "
+                    f"({lib['us_per_iteration']:.1f})" if lib else "n/a")
+            print(f"{name:>12} {r['horizon']:>7} | {ph['linearize_us']:9.1f} | "
+                  f"{ph['update_us']:8.1f} | {ph['solve_us']:8.1f} | {ph['iterations']:10.0f} | "
+                  f"{ph['us_per_iteration']:7.2f} | {tail}")
+    print("(update: equilibration and OSQP's data update, which refactorizes the KKT matrix "
+          "when the stage values changed: every step of the lane change, never in the LTI "
+          "problem)")
 
 
 def main(argv=None) -> int:

@@ -63,9 +63,9 @@ def solver_tolerance(mpc: LTVMPC) -> tuple[float, float]:
     return tol_u, tol_u * np.abs(B).sum(axis=2).max()
 
 
-def _build(folder: Path, target: str = "mpc_replay") -> Path:
-    res = subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={REPLAY_CFLAGS}", target],
-                         capture_output=True, text=True)
+def _build(folder: Path, target: str = "mpc_replay", cppflags: str = "") -> Path:
+    res = subprocess.run(["make", "-s", "-C", str(folder), f"CFLAGS={REPLAY_CFLAGS}",
+                          f"CPPFLAGS={cppflags}", target], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     return folder / target
 
@@ -315,6 +315,34 @@ def test_zoh_range_guard_is_reported(lane_change, leonard):
     u_c = np.array([[float(v) for v in line.split()[:2]] for line in out])
     _assert_same_steps(u_c, [line.split()[2:] for line in out], np.array(u_py), info_py,
                        solver_tolerance(mpc)[0])
+
+
+def test_profiled_build_times_its_phases(lane_change, tmp_path):
+    """-DMPC_PROFILE: the three phase times of every step are positive and fit inside the
+    step's wall time measured around mpc_step; the steps themselves are unchanged; without
+    the flag the phase times are 0."""
+    lines, py, _, ref, build = lane_change
+    z = np.array([[float(v) for v in l.split()[3:8]] for l in lines[:-2]])[:12]
+    text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate(
+        [z[k], ref.x[k:k + HORIZON + 1].ravel(), ref.u[k:k + HORIZON].ravel()]))
+        for k in range(len(z)))
+    outputs = {}
+    for name, flags in (("plain", ""), ("profiled", "-DMPC_PROFILE")):
+        folder = tmp_path / name
+        shutil.copytree(build / "controller", folder)
+        tool = _build(folder, cppflags=flags)
+        res = subprocess.run([str(tool)], input=text, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        outputs[name] = np.array([[float(v) for v in l.split()]
+                                  for l in res.stdout.strip().splitlines()[:-2]])
+    plain, prof = outputs["plain"], outputs["profiled"]
+    nu = 2
+    same = [c for c in range(plain.shape[1]) if c != nu + 7 and c < nu + 8]  # all but times
+    np.testing.assert_array_equal(prof[:, same], plain[:, same])
+    assert (plain[:, nu + 8:] == 0).all()
+    phases, wall = prof[:, nu + 8:], prof[:, nu + 7]
+    assert (phases > 0).all()
+    assert (phases.sum(axis=1) <= wall + 2).all()  # nested in the outer timing; %.0f rounding
 
 
 def test_export_is_byte_stable_and_manifest_hashes_every_file(tmp_path):

@@ -3,6 +3,7 @@
 #   make build                  -> only build $(OUT)
 #   make HORIZON=20 STEPS=100   -> another horizon / run length (own build folder)
 #   make OUT=/tmp/x BUILD=/tmp/b CFLAGS=...   (what tests/test_embed_mpc.py does)
+#   make CPPFLAGS=-DMPC_PROFILE BUILD=...      -> controller with phase times in mpc_info
 # Exporting needs the project's Python (make .venv/.eomc-installed at the root); the program
 # itself needs only a C99 compiler, libc and libm.
 ROOT    := ../..
@@ -18,7 +19,7 @@ LDLIBS  ?= -lm
 CTRL    := $(BUILD)/controller
 PYSRC   := export.py $(wildcard $(ROOT)/runtime/*.py $(ROOT)/runtime/*/*.py $(ROOT)/runtime/*/*/*.py)
 
-.PHONY: all build run clean
+.PHONY: all build run clean FORCE
 
 all: run
 
@@ -28,11 +29,12 @@ $(BUILD)/exported: $(PYSRC) $(GEN)/leonard.c
 	$(PY) export.py --horizon $(HORIZON) --steps $(STEPS) --out $(BUILD)
 	@touch $@
 
-$(CTRL)/libmpc.a: $(BUILD)/exported
-	$(MAKE) -s -C $(CTRL) CC=$(CC) CFLAGS="$(CFLAGS)" libmpc.a
+# the controller's own Makefile decides what to rebuild (it tracks its flags)
+$(CTRL)/libmpc.a: $(BUILD)/exported FORCE
+	$(MAKE) -s -C $(CTRL) CC=$(CC) CFLAGS="$(CFLAGS)" CPPFLAGS="$(CPPFLAGS)" libmpc.a
 
 $(OUT): main.c $(CTRL)/libmpc.a $(GEN)/leonard.c $(GEN)/leonard.h
-	$(CC) $(CFLAGS) -I$(GEN) -I$(CTRL) -I$(BUILD) -o $@ main.c $(GEN)/leonard.c $(CTRL)/libmpc.a $(LDLIBS)
+	$(CC) $(CPPFLAGS) $(CFLAGS) -I$(GEN) -I$(CTRL) -I$(BUILD) -o $@ main.c $(GEN)/leonard.c $(CTRL)/libmpc.a $(LDLIBS)
 
 run: $(OUT)
 	$(OUT)

@@ -1,6 +1,14 @@
 /* MPC controller exported by eomc (runtime.mpc_export): the steps of runtime.mpc.LTVMPC.step
  * in C. Every array is static; the constant data (scatter positions, shift maps, weights,
- * equilibration) come from the Python controller's setup (mpc_data.h). */
+ * equilibration) come from the Python controller's setup (mpc_data.h).
+ *
+ * Compiled with -DMPC_PROFILE, each step also times its phases (mpc_info.t_*_us) with the
+ * POSIX clock_gettime; without it the controller needs nothing beyond libc and libm and the
+ * phase times are 0. */
+#ifdef MPC_PROFILE
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
+#endif
 #include <math.h>
 #include <string.h>
 
@@ -42,6 +50,16 @@ static long first_nonfinite(const double *v, long n) {
         if (!isfinite(v[i])) return i;
     return -1;
 }
+
+#ifdef MPC_PROFILE
+static double now_us(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec * 1e6 + (double)t.tv_nsec * 1e-3;
+}
+#else
+static double now_us(void) { return 0.0; }
+#endif
 
 static double clip(double v, double lo, double hi) { return fmin(fmax(v, lo), hi); }
 
@@ -197,13 +215,21 @@ int mpc_step(const double *x, const double *ref, double *u, mpc_info *info) {
     if (!initialized) init_once();
     memcpy(xref, ref, sizeof xref);
     memcpy(uref, ref + (HORIZON + 1) * NX, sizeof uref);
+    double t0 = now_us();
     prepare_plan(x);
     int ret;
     if (!linearize(x, &info->expm_norm_exceeded)) {
         ret = fallback(MPC_STATUS_NONFINITE_MODEL, info, u);
+        info->t_linearize_us = now_us() - t0;
     } else {
         fill_step_data(x);
-        ret = update_qp() ? solve(info, u) : fallback(MPC_STATUS_UPDATE_FAILED, info, u);
+        double t1 = now_us();
+        int updated = update_qp();
+        double t2 = now_us();
+        ret = updated ? solve(info, u) : fallback(MPC_STATUS_UPDATE_FAILED, info, u);
+        info->t_linearize_us = t1 - t0;
+        info->t_update_us = t2 - t1;
+        info->t_solve_us = now_us() - t2;
     }
     info->plan_age = plan_age;
     return ret;

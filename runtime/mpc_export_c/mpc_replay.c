@@ -6,8 +6,10 @@
  * separated. Prints one line per step:
  *
  *   u[MPC_NU] return status iterations fallback expm_norm_exceeded plan_age bad_input ns
+ *   linearize_ns update_ns solve_ns
  *
- * (%.17g; ns: wall time of mpc_step, CLOCK_MONOTONIC), then "steps K" and
+ * (%.17g; ns: wall time of mpc_step, CLOCK_MONOTONIC; the phase times of mpc_info, 0 unless
+ * the controller was compiled with -DMPC_PROFILE), then "steps K" and
  * "allocations A": malloc/calloc/realloc calls made inside mpc_step (the program is linked
  * with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc). Exit status 2 on a truncated step.
  */
@@ -54,8 +56,9 @@ int main(void) {
         clock_gettime(CLOCK_MONOTONIC, &t1);
         long ns = (long)(t1.tv_sec - t0.tv_sec) * 1000000000L + (t1.tv_nsec - t0.tv_nsec);
         for (int i = 0; i < MPC_NU; i++) printf("%.17g ", u[i]);
-        printf("%d %d %d %d %d %d %ld %ld\n", ret, info.status, info.iterations, info.fallback,
-               info.expm_norm_exceeded, info.plan_age, info.bad_input, ns);
+        printf("%d %d %d %d %d %d %ld %ld %.0f %.0f %.0f\n", ret, info.status, info.iterations,
+               info.fallback, info.expm_norm_exceeded, info.plan_age, info.bad_input, ns,
+               1e3 * info.t_linearize_us, 1e3 * info.t_update_us, 1e3 * info.t_solve_us);
         steps++;
     }
     printf("steps %ld\nallocations %ld\n", steps, allocations);
