@@ -17,7 +17,8 @@ Two ways to get C speed, named for what they do:
 :class:`BufferedFunction` calls a dense function through preallocated numpy buffers
 (``Function.buffer()``), which skips CasADi's argument conversion; :func:`bind_buffers` is the
 binding step itself, for callers that own their buffers (the MPC's horizon call, the
-generated-model calls). :func:`mapaccum_nested` rolls a step function out over long horizons.
+generated-model calls). :func:`mapaccum_nested` rolls a step function out over long horizons;
+:func:`threaded_map` maps a function over many columns on a bounded number of threads.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ __all__ = [
     "cache_folder",
     "compile_c",
     "mapaccum_nested",
+    "threaded_map",
 ]
 
 JIT_FLAGS = ("-O2",)
@@ -341,3 +343,51 @@ def _flat(f: ca.Function, K: int, const: set, final_only: bool) -> ca.Function:
     return ca.Function(f"{f.name()}_flat{K}", [x0, *ins], [first, *outs[1:]],
                        ["x0", *[f.name_in(i) for i in range(1, f.n_in())]],
                        ["x_final" if final_only else "x", *[f.name_out(i) for i in range(1, f.n_out())]])
+
+
+# --------------------------------------------------------------------------- maps
+def threaded_map(f: ca.Function, name: str, n: int, threads: int,
+                 reduce_in: Sequence[int] = ()) -> ca.Function:
+    """``f`` mapped over ``n`` columns, evaluated on at most ``threads`` threads.
+
+    CasADi's ``"thread"`` map starts one thread per column at every call, whatever its
+    ``max_num_threads`` option says: a chunk of 250 runs on two cores ran 250 threads, which
+    then competed for the cores. Here the columns are cut into ``threads`` serial maps that a
+    thread map of that many elements runs side by side, and a serial map takes the remainder
+    when ``threads`` does not divide ``n``. Each column is computed by the same arithmetic as
+    in a serial map, so the results are identical.
+
+    Parameters
+    ----------
+    f : casadi.Function
+    name : str
+        Name of the mapped function.
+    n : int
+        Number of columns (``n >= 1``).
+    threads : int
+        Largest number of threads a call uses (``1``: a serial map).
+    reduce_in : sequence of int
+        Inputs given once for all columns (``Function.map``'s ``reduce_in``).
+
+    Returns
+    -------
+    casadi.Function
+        The inputs and outputs of ``f.map(name, "serial", n, reduce_in, [])``.
+    """
+    if n < 1 or threads < 1:
+        raise ValueError(f"threaded_map: expected n >= 1 and threads >= 1, got {n}, {threads}")
+    red = sorted({int(i) for i in reduce_in})
+    serial = f.map(name, "serial", n, red, [])
+    t = min(int(threads), n)
+    if t == 1:
+        return serial
+    per, rest = divmod(n, t)
+    parts = f.map(f"{name}_part", "serial", per, red, []).map(f"{name}_threads", "thread", t, red, [])
+    ins = [ca.MX.sym(serial.name_in(i), serial.sparsity_in(i)) for i in range(serial.n_in())]
+    head = [a if i in red else a[:, :t * per * f.size2_in(i)] for i, a in enumerate(ins)]
+    outs = parts.call(head)
+    if rest:
+        tail = f.map(f"{name}_rest", "serial", rest, red, []).call(
+            [a if i in red else a[:, t * per * f.size2_in(i):] for i, a in enumerate(ins)])
+        outs = [ca.horzcat(o, r) for o, r in zip(outs, tail)]
+    return ca.Function(name, ins, outs, serial.name_in(), serial.name_out())

@@ -59,7 +59,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from runtime.casadi_tools import compile_c, mapaccum_nested
+from runtime.casadi_tools import compile_c, mapaccum_nested, threaded_map
 from runtime.control_laws import computed_torque
 from runtime.model import GeneratedModel, ParamsLike
 from runtime.plant import ConstrainedPlant
@@ -776,15 +776,13 @@ def batch_function(step: ca.Function, K: int, n: int, *, trace: bool = False, sh
 
     ``(X0 (n_x, n), REF (3k, K) or (3k, K n), NOISE (2k, K n), CFG (n_cfg, n))`` -> final states
     ``(n_x, n)`` [and the trace ``Y``]; long horizons nest mapaccums
-    (:func:`runtime.casadi_tools.mapaccum_nested`), the runs are a CasADi map over ``threads``.
+    (:func:`runtime.casadi_tools.mapaccum_nested`), the runs are a map on at most ``threads`` threads (:func:`runtime.casadi_tools.threaded_map`).
     """
     run = mapaccum_nested(step, K, constant=(3,), final_only=True)
     if not trace:
         x0, R, W, cfg = (ca.MX.sym(run.name_in(i), run.sparsity_in(i)) for i in range(4))
         run = ca.Function("run_final", [x0, R, W, cfg], [run(x0, R, W, cfg)[0]])
-    par = "thread" if threads > 1 and n > 1 else "serial"
-    opts = {"max_num_threads": threads} if par == "thread" else {}
-    return run.map(f"runs{n}", par, n, [1] if shared_reference else [], [], opts)
+    return threaded_map(run, f"runs{n}", n, threads, [1] if shared_reference else [])
 
 
 def summarize(final: np.ndarray, layout: Mapping[str, int], K: int, Ts: float, saturation_time: float) -> dict:

@@ -13,13 +13,14 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import control
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 import runtime
-from runtime.casadi_tools import CHUNK, compile_c, mapaccum_nested
+from runtime.casadi_tools import CHUNK, compile_c, mapaccum_nested, threaded_map
 from runtime.closed_loop import ClosedLoop, Run
 from runtime.plant import ConstrainedPlant
 from tests.oracles import homer_thesis as ho
@@ -393,6 +394,32 @@ def test_nested_mapaccum_equals_flat(homer):
     flat, nested = step.mapaccum("flat", K)(z0, U, P), mapaccum_nested(step, K)(z0, U, P)
     for a, b in zip(flat, nested):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _thread_counts(F: ca.Function) -> list[int]:
+    """Columns each thread map inside ``F`` splits its call into (its threads per call)."""
+    counts = []
+    for g in [F, *F.find_functions()]:
+        if g.class_name() == "ThreadMap":
+            inner = g.get_function("f")
+            counts.append(g.size2_in(0) // inner.size2_in(0))
+    return counts
+
+
+@pytest.mark.parametrize("n, threads", [(7, 2), (8, 2), (9, 3), (5, 1), (2, 4)])
+def test_threaded_map_bounds_its_threads_and_equals_the_serial_map(n, threads):
+    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 3)
+    f = ca.Function("f", [x, r], [ca.sin(x * r[0]) + r[1:], ca.sum1(x) * r[2]])
+    F = threaded_map(f, "runs", n, threads, reduce_in=[1])
+    assert _thread_counts(F) == ([min(threads, n)] if min(threads, n) > 1 else [])
+    # CasADi's own thread map starts one thread per column, whatever its option says
+    assert _thread_counts(f.map("m", "thread", n, [1], [], {"max_num_threads": 2})) == [n]
+    X, R = np.random.default_rng(n).normal(size=(2, n)), np.array([0.7, -0.2, 1.3])
+    ref = f.map("m", "serial", n, [1], [])(X, R)
+    for a, b in zip(F(X, R), ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="threads >= 1"):
+        threaded_map(f, "runs", n, 0)
 
 
 def test_one_hour_run_keeps_the_constraints(homer, tmp_path):
