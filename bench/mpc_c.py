@@ -4,7 +4,8 @@
                           [--no-do-mpc] [--json FILE]
 
 Two problems, each timed per step over the whole closed loop (median and p99; the Python
-routes leave out their first step, which includes setup and compilation):
+routes and the phase medians leave out the first step: the cold start, and for the linear
+problem's Python routes also setup and compilation):
 
 Lane change (Leonard's nonlinear generated model, 3.5 m, 150 steps, LTV: the stage models
 and so the QP matrix change every step)
@@ -87,7 +88,7 @@ def _osqp_stats(record: list) -> dict:
     upd, sol = 1e6 * a[:, 0], 1e6 * a[:, 1]
     return {"update_us": float(np.median(upd)), "solve_us": float(np.median(sol)),
             "total": _stats(upd + sol), "iterations": float(np.median(a[:, 2])),
-            "us_per_iteration": float(np.median(sol / a[:, 2]))}
+            "us_per_iteration": float(np.median(sol / np.maximum(a[:, 2], 1)))}
 
 
 def _phase_stats(phases: np.ndarray, iterations: np.ndarray) -> dict:

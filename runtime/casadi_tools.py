@@ -350,12 +350,13 @@ def threaded_map(f: ca.Function, name: str, n: int, threads: int,
                  reduce_in: Sequence[int] = ()) -> ca.Function:
     """``f`` mapped over ``n`` columns, evaluated on at most ``threads`` threads.
 
-    CasADi's ``"thread"`` map starts one thread per column at every call, whatever its
-    ``max_num_threads`` option says: a chunk of 250 runs on two cores ran 250 threads, which
-    then competed for the cores. Here the columns are cut into ``threads`` serial maps that a
-    thread map of that many elements runs side by side, and a serial map takes the remainder
-    when ``threads`` does not divide ``n``. Each column is computed by the same arithmetic as
-    in a serial map, so the results are identical.
+    CasADi's ``"thread"`` map ignores its ``max_num_threads`` option and starts one thread
+    per column at every call: a chunk of 250 runs on two cores ran 250 threads, which then
+    competed for the cores. Here the columns are cut into at most ``threads`` equal serial
+    maps that one thread map runs side by side; when ``threads`` does not divide ``n``, the
+    last part is padded with copies of the last column, whose results are dropped. Each
+    column is computed by the same arithmetic as in a serial map, so the results are
+    identical.
 
     Parameters
     ----------
@@ -378,16 +379,15 @@ def threaded_map(f: ca.Function, name: str, n: int, threads: int,
         raise ValueError(f"threaded_map: expected n >= 1 and threads >= 1, got {n}, {threads}")
     red = sorted({int(i) for i in reduce_in})
     serial = f.map(name, "serial", n, red, [])
-    t = min(int(threads), n)
+    per = -(-n // min(int(threads), n))  # columns per thread
+    t = -(-n // per)  # threads needed
     if t == 1:
         return serial
-    per, rest = divmod(n, t)
+    pad = t * per - n
     parts = f.map(f"{name}_part", "serial", per, red, []).map(f"{name}_threads", "thread", t, red, [])
     ins = [ca.MX.sym(serial.name_in(i), serial.sparsity_in(i)) for i in range(serial.n_in())]
-    head = [a if i in red else a[:, :t * per * f.size2_in(i)] for i, a in enumerate(ins)]
-    outs = parts.call(head)
-    if rest:
-        tail = f.map(f"{name}_rest", "serial", rest, red, []).call(
-            [a if i in red else a[:, t * per * f.size2_in(i):] for i, a in enumerate(ins)])
-        outs = [ca.horzcat(o, r) for o, r in zip(outs, tail)]
+    padded = [a if i in red or not pad else
+              ca.horzcat(a, ca.repmat(a[:, (n - 1) * f.size2_in(i):], 1, pad))
+              for i, a in enumerate(ins)]
+    outs = [o[:, :n * f.size2_out(j)] for j, o in enumerate(parts.call(padded))]
     return ca.Function(name, ins, outs, serial.name_in(), serial.name_out())

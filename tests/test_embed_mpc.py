@@ -320,7 +320,8 @@ def test_zoh_range_guard_is_reported(lane_change, leonard):
 def test_profiled_build_times_its_phases(lane_change, tmp_path):
     """-DMPC_PROFILE: the three phase times of every step are positive and fit inside the
     step's wall time measured around mpc_step; the steps themselves are unchanged; without
-    the flag the phase times are 0."""
+    the flag the phase times are 0. (Which phase is which is not asserted: any ordering
+    check would rest on timings.)"""
     lines, py, _, ref, build = lane_change
     z = np.array([[float(v) for v in l.split()[3:8]] for l in lines[:-2]])[:12]
     text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate(

@@ -17,7 +17,8 @@ CC      := gcc
 CFLAGS  ?= -O3 -std=c99 -Wall -Werror
 LDLIBS  ?= -lm
 CTRL    := $(BUILD)/controller
-PYSRC   := export.py $(wildcard $(ROOT)/runtime/*.py $(ROOT)/runtime/*/*.py $(ROOT)/runtime/*/*/*.py)
+PYSRC   := export.py $(wildcard $(ROOT)/runtime/*.py $(ROOT)/runtime/*/*.py $(ROOT)/runtime/*/*/*.py) \
+           $(wildcard $(ROOT)/runtime/mpc_export_c/*)
 
 .PHONY: all build run clean FORCE
 

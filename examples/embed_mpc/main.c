@@ -16,7 +16,9 @@
  * (wall time of mpc_step, CLOCK_MONOTONIC; percentiles interpolated as numpy's default).
  * Exit status 1 when a generated function fails.
  */
-#define _POSIX_C_SOURCE 199309L
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L /* clock_gettime */
+#endif
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>

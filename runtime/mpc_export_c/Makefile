@@ -2,7 +2,9 @@
 #   make              -> libmpc.a (link it with -lm; include mpc.h)
 #   make mpc_replay   -> replay tool (reads steps from stdin; counts allocations; GNU ld)
 #   make CPPFLAGS=-DMPC_PROFILE ...   -> the same with per-step phase times in mpc_info
-CC     ?= gcc
+ifeq ($(origin CC),default)
+CC := gcc
+endif
 CFLAGS ?= -O3 -std=c99 -Wall
 OSQP_INC := -Iosqp/inc/public -Iosqp/inc/private -Iosqp
 SRCS := mpc.c mpc_stage.c $(wildcard osqp/src/*.c) osqp/mpc_qp_workspace.c
@@ -14,7 +16,7 @@ all: libmpc.a
 
 # The objects depend on the flags they were compiled with: other flags, a new build.
 FLAGS_STAMP := .build-flags
-BUILD_FLAGS := $(CC) $(CPPFLAGS) $(CFLAGS)
+BUILD_FLAGS := $(subst ','\'',$(CC) $(CPPFLAGS) $(CFLAGS))
 $(shell printf '%s\n' '$(BUILD_FLAGS)' | cmp -s - $(FLAGS_STAMP) || \
         printf '%s\n' '$(BUILD_FLAGS)' > $(FLAGS_STAMP))
 

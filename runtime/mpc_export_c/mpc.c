@@ -6,7 +6,9 @@
  * POSIX clock_gettime; without it the controller needs nothing beyond libc and libm and the
  * phase times are 0. */
 #ifdef MPC_PROFILE
-#define _POSIX_C_SOURCE 199309L
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L /* clock_gettime */
+#endif
 #include <time.h>
 #endif
 #include <math.h>

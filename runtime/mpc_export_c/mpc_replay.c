@@ -13,7 +13,9 @@
  * "allocations A": malloc/calloc/realloc calls made inside mpc_step (the program is linked
  * with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc). Exit status 2 on a truncated step.
  */
-#define _POSIX_C_SOURCE 199309L
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L /* clock_gettime */
+#endif
 #include <stdio.h>
 #include <stdlib.h>
 #include <time.h>

@@ -406,15 +406,18 @@ def _thread_counts(F: ca.Function) -> list[int]:
     return counts
 
 
-@pytest.mark.parametrize("n, threads", [(7, 2), (8, 2), (9, 3), (5, 1), (2, 4)])
-def test_threaded_map_bounds_its_threads_and_equals_the_serial_map(n, threads):
-    x, r = ca.SX.sym("x", 2), ca.SX.sym("r", 3)
-    f = ca.Function("f", [x, r], [ca.sin(x * r[0]) + r[1:], ca.sum1(x) * r[2]])
+@pytest.mark.parametrize("n, threads, used", [(7, 2, 2), (8, 2, 2), (9, 3, 3), (7, 4, 4),
+                                               (5, 1, 1), (2, 4, 2), (10, 4, 4), (9, 4, 3)])
+def test_threaded_map_bounds_its_threads_and_equals_the_serial_map(n, threads, used):
+    """Columns of several entries per run (as the closed loop's reference and noise), a
+    reduced input, a remainder padded: the serial map's results, on at most ``threads``."""
+    x, r = ca.SX.sym("x", 2, 3), ca.SX.sym("r", 3)
+    f = ca.Function("f", [x, r], [ca.sin(x * r[0]) + r[1], ca.sum1(x) * r[2]])
     F = threaded_map(f, "runs", n, threads, reduce_in=[1])
-    assert _thread_counts(F) == ([min(threads, n)] if min(threads, n) > 1 else [])
+    assert _thread_counts(F) == ([used] if used > 1 else [])
     # CasADi's own thread map starts one thread per column, whatever its option says
     assert _thread_counts(f.map("m", "thread", n, [1], [], {"max_num_threads": 2})) == [n]
-    X, R = np.random.default_rng(n).normal(size=(2, n)), np.array([0.7, -0.2, 1.3])
+    X, R = np.random.default_rng(n).normal(size=(2, 3 * n)), np.array([0.7, -0.2, 1.3])
     ref = f.map("m", "serial", n, [1], [])(X, R)
     for a, b in zip(F(X, R), ref):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
