@@ -93,11 +93,7 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
                                       _constraint_residual(model, states, sol[meth], cfun)))
             results.append(PairResult(mode, f"{meth}~energy", "power balance dT/dt = P",
                                       _power_residual(model, power, states, u_values, sol[meth])))
-    for r in results:
-        if not r.residual <= tol:
-            raise CrossCheckError(f"cross-check failed for model {model.name!r}, mode {r.mode!r}: "
-                                  f"{r.pair} disagree on {r.quantity}, relative residual {r.residual:.3e} "
-                                  f"> {tol:.0e}")
+    _raise_above(model, results, tol)
     return results
 
 
@@ -228,3 +224,68 @@ def _reduced_symbolic(model: Model, lag: Equations, kane: Equations, mode: str) 
     for what, diff in (("reduced mass matrix (symbolic)", dm), ("reduced forcing (symbolic)", df)):
         out.append(PairResult(mode, "kane~lagrange", what, 0.0 if diff.is_zero_matrix else float("inf")))
     return out
+
+
+def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], trees: dict, signals,
+                    samples: int = 24, seed: int = 1, tol: float = DEFAULT_TOL) -> list[PairResult]:
+    """The recursive algorithms on the kinematic tree against Lagrange's equations.
+
+    Per mode with a tree, at random states on the constraint manifold, random inputs and random
+    parameter sets: the articulated-body accelerations and multipliers against the KKT solution
+    of Lagrange's system, the composite-rigid-body mass matrix against the Hessian of the kinetic
+    energy, the recursive Newton-Euler inverse dynamics at random accelerations against
+    ``M qdd + Mdot qd - dT/dq - Q(u = 0)`` and its gravity form against ``dV/dq``.
+    """
+    import casadi as ca
+
+    rng = np.random.default_rng(seed)
+    states = sample_states(model, rng, samples, signals=signals)
+    sig = signals
+    n, m = model_dims(model)
+    results: list[PairResult] = []
+    for mode, tr in sorted(trees.items()):
+        lag = equations[("lagrange", mode)].casadi
+        pc = tr.pieces(sig, mode)
+        u = sig.u[mode]
+        zero_u = ca.DM.zeros(u.shape)
+        id_lag = ca.substitute(lag["M_eff"] @ sig.qdd + lag["Mdot_qd"] - lag["G"] - lag["Q0"], u, zero_u)
+        outs = [pc["qdd"], pc["lam"], lag["matrix"], lag["rhs"], pc["M"], lag["M"], pc["tau"], id_lag,
+                ca.vertcat(pc["T"], pc["G"], pc["Mdot_qd"]), ca.vertcat(lag["T"], lag["G"], lag["Mdot_qd"])]
+        if "tau_g" in pc:
+            outs += [pc["tau_g"], ca.gradient(lag["V"], sig.q)]
+        worst_T = 0.0
+        f = ca.Function("tree_check", [sig.q, sig.qd, sig.qdd, u, sig.p], outs)
+        worst = {k: 0.0 for k in ("qdd", "lam", "M", "tau", "tau_g")}
+        for s in states:
+            pv = [s["p"][k] for k in model.param_symbols]
+            uv = rng.normal(scale=5.0, size=u.shape[0])
+            qdd_r = rng.normal(size=n)
+            v = [np.asarray(x, dtype=float) for x in f(s["q"], s["qd"], qdd_r, uv, pv)]
+            z = np.linalg.solve(v[2], v[3].ravel())
+            worst["qdd"] = max(worst["qdd"], _rel(v[0].ravel(), z[:n]))
+            if m:
+                worst["lam"] = max(worst["lam"], _rel(v[1].ravel(), z[n:n + m]))
+            worst["M"] = max(worst["M"], _rel(v[4], v[5]))
+            worst["tau"] = max(worst["tau"], _rel(v[6].ravel(), v[7].ravel()))
+            worst_T = max(worst_T, _rel(v[8].ravel(), v[9].ravel()))
+            if "tau_g" in pc:
+                worst["tau_g"] = max(worst["tau_g"], _rel(v[10].ravel(), v[11].ravel()))
+        results.append(PairResult(mode, "articulated_body~lagrange", "qdd", worst["qdd"]))
+        if m:
+            results.append(PairResult(mode, "articulated_body~lagrange", "lambda", worst["lam"]))
+        results.append(PairResult(mode, "composite_rigid_body~lagrange", "mass matrix", worst["M"]))
+        results.append(PairResult(mode, "recursive_newton_euler~lagrange", "inverse dynamics", worst["tau"]))
+        results.append(PairResult(mode, "tree_energy~lagrange", "T, dT/dq, Mdot qd", worst_T))
+        if "tau_g" in pc:
+            results.append(PairResult(mode, "recursive_newton_euler~lagrange", "generalized gravity dV/dq",
+                                      worst["tau_g"]))
+    _raise_above(model, results, tol)
+    return results
+
+
+def _raise_above(model: Model, results: list[PairResult], tol: float) -> None:
+    for r in results:
+        if not r.residual <= tol:
+            raise CrossCheckError(f"cross-check failed for model {model.name!r}, mode {r.mode!r}: "
+                                  f"{r.pair} disagree on {r.quantity}, relative residual {r.residual:.3e} "
+                                  f"> {tol:.0e}")

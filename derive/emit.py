@@ -34,6 +34,18 @@ TIMINGS = "timings.json"  # per-stage seconds of the last derivation (not commit
 class Emitted:
     function: ca.Function
     doc: str
+    route: str = "lagrange"  # the derivation the function's graph comes from (see ROUTES)
+
+
+ROUTES = {
+    "lagrange": "Lagrange's equations (energy derivatives by AD; KKT system solved by the Schur complement)",
+    "kane": "Kane's reduced equations (independent speeds)",
+    "kinematics": "the model's kinematics (no dynamics)",
+    "articulated_body": "articulated-body algorithm on the kinematic tree, constraints by the Schur complement",
+    "composite_rigid_body": "composite-rigid-body algorithm on the kinematic tree",
+    "recursive_newton_euler": "recursive Newton-Euler on the kinematic tree",
+    "tree_energy": "Lagrange's terms of the kinetic energy built over the kinematic tree (derivatives by AD)",
+}
 
 
 class _Signals:
@@ -44,6 +56,7 @@ class _Signals:
         n = len(md.q)
         self.q = ca.SX.sym("q", n)
         self.qd = ca.SX.sym("qd", n)
+        self.qdd = ca.SX.sym("qdd", n)
         self.p = ca.SX.sym("p", len(md.parameters))
         self.u = {mode: ca.SX.sym("u", len(e.inputs)) for (meth, mode), e in d.equations.items() if meth == "lagrange"}
         sym = Symbols.of(md)
@@ -71,49 +84,72 @@ def build_functions(d: Derivation) -> list[Emitted]:
         pc = lag.pieces
         M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = sig.converter(d, "torque").matrices(
             [pc[k] for k in names[:-1]] + [sp.Matrix([pc["T"]])])
+    energy_route = "lagrange"
+    if "torque" in d.trees:  # the tree's O(n) energy graph gives O(n) derivatives
+        pc = d.trees["torque"].pieces(sig, "torque")
+        G, Mdot_qd, Tk, energy_route = pc["G"], pc["Mdot_qd"], pc["T"], "tree_energy"
     out: list[Emitted] = []
 
-    def add(name, ins, outs, doc):
+    def add(name, ins, outs, doc, route="lagrange"):
         # outputs dense: the runtime's buffers and the C callers read full column-major arrays
         f = ca.Function(name, [v for _, v in ins], [ca.densify(v) for _, v in outs], [k for k, _ in ins],
                         [k for k, _ in outs], {"cse": True})
-        out.append(Emitted(f, doc))
+        out.append(Emitted(f, doc, route))
 
-    add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.")
+    trees = d.trees
+    if "torque" in trees:
+        add("mass_matrix", [("q", q), ("p", p)], [("M", trees["torque"].pieces(sig, "torque")["M"])],
+            "Mass matrix M(q) of the generalized coordinates.", "composite_rigid_body")
+    else:
+        add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.")
     if m:
-        add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.")
-        add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.")
+        add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.", "kinematics")
+        add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.", "kinematics")
     add("input_matrix", [("q", q), ("p", p)], [("D", D)], "Input matrix D(q): generalized force Q = D u.")
-    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.")
-    add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.")
-    add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).")
+    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", energy_route)
+    add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.", energy_route)
+    add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).", energy_route)
     if lag.sx is not None and md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
         add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.casadi["f"])],
             f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "
-            "constraint manifold).")
+            "constraint manifold).", "kinematics")
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if ("lagrange", mode) not in d.equations:
             continue
         e = d.lagrange(mode)
         K, r = (e.sx["matrix"], e.sx["rhs"]) if e.sx is not None else sig.converter(d, mode).matrices([e.matrix, e.rhs])
-        z = solve_kkt(K, r, n, m)
         um = sig.u[mode]
         what = "input torques/forces" if mode == "torque" else "motor voltages"
+        ins = [("q", q), ("qd", qd), ("u", um), ("p", p)]
+        # every route's accelerations are proven equal by the cross-check: emit the smallest graph
+        # (the KKT solve of the whole mass matrix only when it may be: without Kane's reduced form
+        # or the tree, or for the multipliers of small models)
+        qdd_routes, lam_routes = {}, {}
         kane = d.equations.get(("kane", mode))
-        if kane is not None and kane.sx is not None and "qdd" in kane.sx:
-            # Kane's reduced form (p x p solve) is the cheaper graph; the cross-check proves it equal to the KKT's
-            add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", kane.sx["qdd"])],
-                f"Constrained accelerations qdd from Kane's reduced equations, {what} u.")
-        else:
-            add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", z[:n])],
-                f"Constrained accelerations qdd from the KKT system, {what} u.")
+        if kane is not None and (m or mode not in trees):  # without constraints Kane's is a flat n x n solve
+            explicit = kane.pieces.get("explicit_qdd")
+            kane_qdd = explicit() if explicit is not None else None
+            if kane_qdd is not None:
+                qdd_routes["kane"] = kane_qdd
+        if mode in trees:
+            pc = trees[mode].pieces(sig, mode)
+            qdd_routes["articulated_body"], lam_routes["articulated_body"] = pc["qdd"], pc["lam"]
+        if not qdd_routes or (m and mode not in trees):
+            z = solve_kkt(K, r, n, m)
+            qdd_routes.setdefault("lagrange", z[:n])
+            lam_routes["lagrange"] = z[n:n + m]
+        route = _smallest(ins, qdd_routes)
+        add(f"forward_dynamics{suffix}", ins, [("qdd", qdd_routes[route])],
+            f"Constrained accelerations qdd ({ROUTES[route]}), {what} u.", route)
         if m:
-            add(f"multipliers{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("lam", z[n:n + m])],
+            route = _smallest(ins, lam_routes)
+            add(f"multipliers{suffix}", ins, [("lam", lam_routes[route])],
                 f"Reaction forces of the {'' if md.holonomic_constraints else 'no-slip '}constraints along their "
-                f"directions [N], {what} u.")
+                f"directions [N] ({ROUTES[route]}), {what} u.", route)
     h = Mdot_qd - G - Q0
+    _inverse_dynamics_functions(d, sig, M, h, add)
     if md.partition is not None:
         _partition_functions(md, sig, M, h, D, A, Adot_qd, add)
     if md.motors:
@@ -145,6 +181,34 @@ def build_functions(d: Derivation) -> list[Emitted]:
         outs = list(res) if isinstance(res, (list, tuple)) else [res]
         add(alias, ins, list(zip([f.name_out(i) for i in range(f.n_out())], outs)), f"Alias of {target}.")
     return out
+
+
+def _smallest(ins: list, routes: dict) -> str:
+    """The route whose expression compiles to the fewest instructions (ties: the first listed)."""
+    def size(expr):
+        return ca.Function("size", [v for _, v in ins], [ca.densify(expr)], {"cse": True}).n_instructions()
+
+    return min(routes, key=lambda r: (size(routes[r]), list(routes).index(r)))
+
+
+def _inverse_dynamics_functions(d: Derivation, sig, M, h, add) -> None:
+    """Inverse dynamics and its gravity form: recursive Newton-Euler on a tree, else Lagrange's terms."""
+    md = d.model
+    q, qd, qdd, p = sig.q, sig.qd, sig.qdd, sig.p
+    doc = ("Inverse dynamics: the generalized forces D u + A^T lam that produce the accelerations qdd, i.e. "
+           "M qdd + h(q, qd) less the generalized forces of gravity and of the loads that do not depend on u.")
+    gdoc = "Generalized gravity: the generalized forces that hold the model still against gravity, dV/dq."
+    if "torque" in d.trees:
+        pc = d.trees["torque"].pieces(sig, "torque")
+        add("inverse_dynamics", [("q", q), ("qd", qd), ("qdd", qdd), ("p", p)], [("tau", pc["tau"])], doc,
+            "recursive_newton_euler")
+        if "tau_g" in pc:
+            add("generalized_gravity", [("q", q), ("p", p)], [("tau_g", pc["tau_g"])], gdoc, "recursive_newton_euler")
+        return
+    add("inverse_dynamics", [("q", q), ("qd", qd), ("qdd", qdd), ("p", p)], [("tau", M @ qdd + h)], doc)
+    lag = d.lagrange("torque")
+    if md.gravity_field is not None and lag.sx is not None:
+        add("generalized_gravity", [("q", q), ("p", p)], [("tau_g", ca.gradient(lag.sx["V"], q))], gdoc)
 
 
 def _as_sx(sig, mats: list) -> list:
@@ -304,7 +368,12 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],
+                       "route": e.route,
                        "file": f"{e.function.name()}.casadi"} for e in funcs],
+        "routes": {r: ROUTES[r] for r in sorted({e.route for e in funcs})},
+        "kinematic_tree": {"modes": sorted(d.trees), "skipped": dict(sorted(d.tree_skipped.items())),
+                           **({"bodies": len(next(iter(d.trees.values())).links),
+                               "depth": next(iter(d.trees.values())).depth} if d.trees else {})},
         "linearization": {mode: _linearization_entry(md, mode, lin) for mode, lin in sorted(d.linear.items())},
         "methods": sorted({meth for meth, _ in d.equations}),
         "methods_skipped": d.skipped,

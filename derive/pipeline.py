@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import spatial
-from .crosscheck import PairResult, crosscheck
+from . import spatial, tree
+from .crosscheck import PairResult, crosscheck, crosscheck_tree
 from .equations import MODES, Equations, has_mode
 from .linearize import LinearModel, linearize, linearize_sx
 from .methods import kane, lagrange, newton_euler
@@ -27,6 +27,8 @@ class Derivation:
     linear: dict = field(default_factory=dict)  # mode -> LinearModel
     skipped: dict = field(default_factory=dict)  # method -> why it does not apply
     signals: Any = None  # spatial.Signals on the CasADi route (the equations are SX in these)
+    trees: dict = field(default_factory=dict)  # mode -> tree.Tree where the bodies form a kinematic tree
+    tree_skipped: dict = field(default_factory=dict)  # mode -> why the recursive algorithms do not apply
     timings: dict = field(default_factory=dict)  # stage -> seconds (never written into the manifest)
 
     def lagrange(self, mode: str) -> Equations:
@@ -77,9 +79,15 @@ def derive(model: Model, samples: int = 24) -> Derivation:
         raise ModelError(f"model {model.name!r}: fewer than two derivation methods apply, nothing to cross-check "
                          f"({'; '.join(skipped.values())})")
     d = Derivation(model, equations, [], skipped=skipped, signals=signals, timings=timings)
+    if signals is not None:
+        t0 = time.perf_counter()
+        d.trees, d.tree_skipped = tree.build_all(model, signals, modes)
+        timings["kinematic tree"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     _check_mass_matrix(model, d)
     d.residuals = crosscheck(model, equations, samples=samples, signals=signals)
+    if d.trees:
+        d.residuals += crosscheck_tree(model, equations, d.trees, signals, samples=samples)
     timings["cross-check"] = time.perf_counter() - t0
     if model.linearization is not None:
         t0 = time.perf_counter()

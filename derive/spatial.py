@@ -113,10 +113,13 @@ class Lowering:
             out += self.rotation(frame) @ self.scalars(list(comps))
         return out
 
-    def dyadic(self, dy: Dyadic, frame: ReferenceFrame) -> ca.SX:
-        """Inertial components of a dyadic given by its matrix in ``frame``."""
-        R = self.rotation(frame)
-        return R @ self._mat(dy.to_matrix(frame)) @ R.T
+    def dyadic(self, dy: Dyadic, frame: ReferenceFrame | None = None) -> ca.SX:
+        """Inertial components of a dyadic, dyad by dyad (SymPy's ``to_matrix`` re-expresses every
+        basis vector through the frames' cosines and is slow for many bodies)."""
+        out = ca.SX.zeros(3, 3)
+        for coef, a, b in dy.args:
+            out += self.scalars([coef]) * (self.vector(a) @ self.vector(b).T)
+        return out
 
 
 @dataclass
@@ -145,6 +148,7 @@ class Kinematics:
         self.model, self.sig, self.mode = model, sig, mode
         self.low = Lowering(model, sig, mode)
         q, qd, qdd = sig.q, sig.qd, sig.qdd
+        self._jac: dict = {}
         self.bodies: dict[str, BodyKin] = {}
         for b in model.bodies:
             rG = self.position(b.masscenter)
@@ -205,8 +209,23 @@ class Kinematics:
         return self.low.scalars([h.expr for h in self.model.holonomic_constraints])
 
     # ---- generalized quantities -----------------------------------------------------
+    def jac_w(self, body: str) -> ca.SX:
+        """Partial angular velocities of a body, d w / d qd (cached: every method and load uses them)."""
+        key = ("w", body)
+        if key not in self._jac:
+            self._jac[key] = ca.jacobian(self.bodies[body].w, self.sig.qd)
+        return self._jac[key]
+
+    def jac_G(self, body: str) -> ca.SX:
+        """Partial velocities of a body's mass centre, d vG / d qd (cached)."""
+        key = ("G", body)
+        if key not in self._jac:
+            self._jac[key] = ca.jacobian(self.bodies[body].vG, self.sig.qd)
+        return self._jac[key]
+
     def point_jacobian(self, rP: ca.SX, body: str) -> ca.SX:
-        return ca.jacobian(self.material_velocity(rP, body), self.sig.qd)
+        """Partial velocities of the body's material point at rP: J_G + [r x] J_w, from the cached ones."""
+        return self.jac_G(body) - ca.skew(rP - self.bodies[body].rG) @ self.jac_w(body)
 
     def generalized_loads(self) -> ca.SX:
         """Q = sum J_P^T F + J_w^T M over the loads, plus gravity on every mass centre."""
@@ -214,12 +233,12 @@ class Kinematics:
         Q = ca.SX.zeros(qd.shape[0], 1)
         for body, rP, vec in self.loads:
             if rP is None:
-                Q += ca.jacobian(self.bodies[body].w, qd).T @ vec
+                Q += self.jac_w(body).T @ vec
             else:
                 Q += self.point_jacobian(rP, body).T @ vec
         if self.gravity is not None:
             for bk in self.bodies.values():
-                Q += ca.jacobian(bk.vG, qd).T @ (bk.m * self.gravity)
+                Q += self.jac_G(bk.name).T @ (bk.m * self.gravity)
         return Q
 
     def kinetic_energy(self) -> ca.SX:
@@ -311,12 +330,12 @@ def lagrange(kin: Kinematics) -> Equations:
 
 def kane(kin: Kinematics) -> Equations:
     md, sig = kin.model, kin.sig
-    qd, qdd = sig.qd, sig.qdd
+    qdd = sig.qdd
     n, m = len(md.q), kin.A.shape[0]
     Fr = kin.generalized_loads()
     Frs = ca.SX.zeros(n, 1)
     for bk in kin.bodies.values():
-        Frs -= ca.jacobian(bk.vG, qd).T @ (bk.m * bk.aG) + ca.jacobian(bk.w, qd).T @ bk.hdot
+        Frs -= kin.jac_G(bk.name).T @ (bk.m * bk.aG) + kin.jac_w(bk.name).T @ bk.hdot
     ind, dep = md.speed_indices()
     S = projection(kin.A, ind, dep)
     rows = S.T @ (Fr + Frs)
@@ -324,8 +343,10 @@ def kane(kin: Kinematics) -> Equations:
         rows = ca.vertcat(rows, kin.A @ qdd + kin.Adot_qd)
     K, rhs = _split(-rows, qdd)
     return Equations("kane", kin.mode, n, m, None, None, sig.inputs[kin.mode],
-                     pieces={"independent": ind, "dependent": dep, "reduced_rows": n - m},
-                     sx={"matrix": K, "rhs": rhs, **_explicit(kin, S, ind, dep)})
+                     pieces={"independent": ind, "dependent": dep, "reduced_rows": n - m,
+                             # built on demand: emission may not need it, and it is O(n^3) for a chain
+                             "explicit_qdd": lambda: _explicit(kin, S, ind, dep).get("qdd")},
+                     sx={"matrix": K, "rhs": rhs})
 
 
 def _explicit(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[int]) -> dict:
@@ -353,7 +374,7 @@ def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[
     p = len(ind)
     Mt, ft = ca.SX.zeros(p, p), ca.SX.zeros(p, 1)
     for bk in kin.bodies.values():
-        JG, Jw = ca.jacobian(bk.vG, qd), ca.jacobian(bk.w, qd)
+        JG, Jw = kin.jac_G(bk.name), kin.jac_w(bk.name)
         VG, Vw = JG @ S, Jw @ S
         aG0 = JG @ c + bk.aG0
         al0 = Jw @ c + bk.alpha0
@@ -362,7 +383,7 @@ def _reduced_accelerations(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[
         F = -bk.m * aG0 + (bk.m * kin.gravity if kin.gravity is not None else 0)
         ft += VG.T @ F - Vw.T @ (bk.I @ al0 + ca.cross(bk.w, bk.I @ bk.w))
     for body, rP, vec in kin.loads:
-        J = ca.jacobian(kin.bodies[body].w, qd) if rP is None else kin.point_jacobian(rP, body)
+        J = kin.jac_w(body) if rP is None else kin.point_jacobian(rP, body)
         ft += (J @ S).T @ vec
     D, Lt, perm = ca.ldl(Mt)  # Mt is symmetric positive definite
     return S @ ca.ldl_solve(ft, D, Lt, perm) + c

@@ -42,6 +42,7 @@ extern "C" {
 #define casadi_f18 CASADI_PREFIX(f18)
 #define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
+#define casadi_f20 CASADI_PREFIX(f20)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
@@ -3644,8 +3645,274 @@ CASADI_SYMBOL_EXPORT int multipliers_work_bytes(casadi_int *sz_arg, casadi_int* 
   return 0;
 }
 
-/* projected_bias:(q[6],qd[6],p[16])->(f[6]) */
+/* inverse_dynamics:(q[6],qd[6],qdd[6],p[16])->(tau[6]) */
 static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25;
+  a00=arg[3]? arg[3][0] : 0;
+  a01=3.;
+  a02=arg[3]? arg[3][1] : 0;
+  a03=(a01*a02);
+  a00=(a00+a03);
+  a03=arg[2]? arg[2][0] : 0;
+  a04=(a00*a03);
+  a05=5.0000000000000000e-01;
+  a05=(a05*a02);
+  a02=arg[3]? arg[3][9] : 0;
+  a06=sin(a02);
+  a07=arg[3]? arg[3][4] : 0;
+  a06=(a06*a07);
+  a08=arg[0]? arg[0][2] : 0;
+  a09=cos(a08);
+  a10=(2.*a09);
+  a11=(a06*a10);
+  a02=cos(a02);
+  a12=(a02*a07);
+  a08=sin(a08);
+  a13=(2.*a08);
+  a14=(a12*a13);
+  a11=(a11+a14);
+  a11=(a05*a11);
+  a14=arg[3]? arg[3][10] : 0;
+  a15=sin(a14);
+  a15=(a15*a07);
+  a16=(a15*a10);
+  a14=cos(a14);
+  a17=(a14*a07);
+  a18=(a17*a13);
+  a16=(a16+a18);
+  a16=(a05*a16);
+  a11=(a11+a16);
+  a16=arg[3]? arg[3][8] : 0;
+  a18=sin(a16);
+  a19=(a18*a07);
+  a10=(a19*a10);
+  a16=cos(a16);
+  a20=(a16*a07);
+  a21=(a20*a13);
+  a10=(a10+a21);
+  a10=(a05*a10);
+  a11=(a11+a10);
+  a10=arg[2]? arg[2][2] : 0;
+  a21=(a11*a10);
+  a04=(a04-a21);
+  a21=arg[1]? arg[1][2] : 0;
+  a22=casadi_sq(a21);
+  a23=(a19*a13);
+  a24=-2.;
+  a25=(a24*a09);
+  a25=(a25*a16);
+  a25=(a25*a07);
+  a23=(a23+a25);
+  a23=(a23*a05);
+  a25=(a06*a13);
+  a02=(a24*a02);
+  a02=(a02*a09);
+  a02=(a02*a07);
+  a25=(a25+a02);
+  a25=(a25*a05);
+  a23=(a23+a25);
+  a13=(a15*a13);
+  a24=(a24*a14);
+  a24=(a24*a09);
+  a24=(a24*a07);
+  a13=(a13+a24);
+  a13=(a13*a05);
+  a23=(a23+a13);
+  a13=(a22*a23);
+  a04=(a04+a13);
+  if (res[0]!=0) res[0][0]=a04;
+  a04=arg[2]? arg[2][1] : 0;
+  a00=(a00*a04);
+  a13=(a23*a10);
+  a00=(a00-a13);
+  a22=(a11*a22);
+  a00=(a00-a22);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[3]? arg[3][2] : 0;
+  a22=arg[3]? arg[3][3] : 0;
+  a01=(a01*a22);
+  a00=(a00+a01);
+  a18=casadi_sq(a18);
+  a07=casadi_sq(a07);
+  a07=(2.*a07);
+  a18=(a18*a07);
+  a16=casadi_sq(a16);
+  a16=(a07*a16);
+  a18=(a18+a16);
+  a18=(a05*a18);
+  a00=(a00+a18);
+  a07=(a05*a07);
+  a00=(a00+a07);
+  a00=(a00+a07);
+  a00=(a00*a10);
+  a03=(a11*a03);
+  a04=(a23*a04);
+  a03=(a03+a04);
+  a00=(a00-a03);
+  a03=arg[2]? arg[2][3] : 0;
+  a03=(a22*a03);
+  a00=(a00+a03);
+  a04=arg[2]? arg[2][4] : 0;
+  a04=(a22*a04);
+  a00=(a00+a04);
+  a07=arg[2]? arg[2][5] : 0;
+  a07=(a22*a07);
+  a00=(a00+a07);
+  a23=(a23*a21);
+  a18=arg[1]? arg[1][0] : 0;
+  a23=(a23*a18);
+  a11=(a11*a21);
+  a16=arg[1]? arg[1][1] : 0;
+  a11=(a11*a16);
+  a23=(a23-a11);
+  a11=(a08*a21);
+  a01=(a06*a11);
+  a13=(a09*a21);
+  a24=(a12*a13);
+  a01=(a01-a24);
+  a01=(a01*a18);
+  a24=(a09*a18);
+  a14=(a08*a16);
+  a24=(a24+a14);
+  a24=(a24*a21);
+  a14=(a12*a24);
+  a01=(a01-a14);
+  a14=(a06*a13);
+  a12=(a12*a11);
+  a14=(a14+a12);
+  a14=(a14*a16);
+  a01=(a01-a14);
+  a09=(a09*a16);
+  a08=(a08*a18);
+  a09=(a09-a08);
+  a21=(a21*a09);
+  a06=(a06*a21);
+  a01=(a01-a06);
+  a01=(a05*a01);
+  a06=(a15*a11);
+  a09=(a17*a13);
+  a06=(a06-a09);
+  a06=(a06*a18);
+  a09=(a17*a24);
+  a06=(a06-a09);
+  a09=(a15*a13);
+  a17=(a17*a11);
+  a09=(a09+a17);
+  a09=(a09*a16);
+  a06=(a06-a09);
+  a15=(a15*a21);
+  a06=(a06-a15);
+  a06=(a05*a06);
+  a01=(a01+a06);
+  a06=(a19*a11);
+  a15=(a13*a20);
+  a06=(a06-a15);
+  a06=(a06*a18);
+  a24=(a24*a20);
+  a06=(a06-a24);
+  a13=(a19*a13);
+  a11=(a11*a20);
+  a13=(a13+a11);
+  a13=(a13*a16);
+  a06=(a06-a13);
+  a19=(a19*a21);
+  a06=(a06-a19);
+  a05=(a05*a06);
+  a01=(a01+a05);
+  a23=(a23-a01);
+  a00=(a00+a23);
+  if (res[0]!=0) res[0][2]=a00;
+  a22=(a22*a10);
+  a03=(a22+a03);
+  if (res[0]!=0) res[0][3]=a03;
+  a04=(a22+a04);
+  if (res[0]!=0) res[0][4]=a04;
+  a22=(a22+a07);
+  if (res[0]!=0) res[0][5]=a22;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f9(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int inverse_dynamics_n_in(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_int inverse_dynamics_n_out(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_real inverse_dynamics_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* inverse_dynamics_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "q";
+    case 1: return "qd";
+    case 2: return "qdd";
+    case 3: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* inverse_dynamics_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "tau";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* inverse_dynamics_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* inverse_dynamics_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 4;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 4*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* projected_bias:(q[6],qd[6],p[16])->(f[6]) */
+static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -4524,7 +4791,7 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int projected_bias(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f9(arg, res, iw, w, mem);
+  return casadi_f10(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int projected_bias_checkout(void) {
@@ -4599,7 +4866,7 @@ CASADI_SYMBOL_EXPORT int projected_bias_work_bytes(casadi_int *sz_arg, casadi_in
 }
 
 /* projected_input:(q[6],p[16])->(H[6x6]) */
-static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -6010,7 +6277,7 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int projected_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f10(arg, res, iw, w, mem);
+  return casadi_f11(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int projected_input_checkout(void) {
@@ -6083,7 +6350,7 @@ CASADI_SYMBOL_EXPORT int projected_input_work_bytes(casadi_int *sz_arg, casadi_i
 }
 
 /* reduced_mass:(q[6],p[16])->(Mt[3x3]) */
-static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16;
   a00=arg[1]? arg[1][0] : 0;
@@ -6182,7 +6449,7 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int reduced_mass(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f11(arg, res, iw, w, mem);
+  return casadi_f12(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int reduced_mass_checkout(void) {
@@ -6255,7 +6522,7 @@ CASADI_SYMBOL_EXPORT int reduced_mass_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* reduced_bias:(q[6],qd[6],p[16])->(ft[3]) */
-static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -7134,7 +7401,7 @@ static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int reduced_bias(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f12(arg, res, iw, w, mem);
+  return casadi_f13(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int reduced_bias_checkout(void) {
@@ -7209,7 +7476,7 @@ CASADI_SYMBOL_EXPORT int reduced_bias_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* reduced_input:(q[6],p[16])->(Ht[3x6]) */
-static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -8620,7 +8887,7 @@ static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int reduced_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f13(arg, res, iw, w, mem);
+  return casadi_f14(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int reduced_input_checkout(void) {
@@ -8693,7 +8960,7 @@ CASADI_SYMBOL_EXPORT int reduced_input_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* pd_control:(q[6],qd[6],q1dd_r[3],e[3],ed[3],Kp[3],Kd[3],p[16])->(u[6]) */
-static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -10665,7 +10932,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int pd_control(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f14(arg, res, iw, w, mem);
+  return casadi_f15(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int pd_control_checkout(void) {
@@ -10750,7 +11017,7 @@ CASADI_SYMBOL_EXPORT int pd_control_work_bytes(casadi_int *sz_arg, casadi_int* s
 }
 
 /* pid_control:(q[6],qd[6],q1dd_r[3],e[3],ei[3],ed[3],Kp[3],Ki[3],Kd[3],p[16])->(u[6]) */
-static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -12734,7 +13001,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int pid_control(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f15(arg, res, iw, w, mem);
+  return casadi_f16(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int pid_control_checkout(void) {
@@ -12823,7 +13090,7 @@ CASADI_SYMBOL_EXPORT int pid_control_work_bytes(casadi_int *sz_arg, casadi_int* 
 }
 
 /* control_conditioning:(q[6],p[16])->(cond) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -14498,7 +14765,7 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int control_conditioning(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f16(arg, res, iw, w, mem);
+  return casadi_f17(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int control_conditioning_checkout(void) {
@@ -14571,7 +14838,7 @@ CASADI_SYMBOL_EXPORT int control_conditioning_work_bytes(casadi_int *sz_arg, cas
 }
 
 /* control_gram:(q[6],p[16])->(BBt[3x3]) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -16181,7 +16448,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int control_gram(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f17(arg, res, iw, w, mem);
+  return casadi_f18(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int control_gram_checkout(void) {
@@ -16254,7 +16521,7 @@ CASADI_SYMBOL_EXPORT int control_gram_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* motor_voltage:(q[6],qd[6],u[6],p[16])->(V[6]) */
-static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18;
   a00=arg[3]? arg[3][11] : 0;
@@ -16408,7 +16675,7 @@ static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int motor_voltage(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f18(arg, res, iw, w, mem);
+  return casadi_f19(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int motor_voltage_checkout(void) {
@@ -16485,7 +16752,7 @@ CASADI_SYMBOL_EXPORT int motor_voltage_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* limit_forces:(q[6],qd[6],u[6],p[16])->(u_lim[6]) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21;
   a00=arg[3]? arg[3][12] : 0;
@@ -16673,7 +16940,7 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int limit_forces(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f19(arg, res, iw, w, mem);
+  return casadi_f20(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int limit_forces_checkout(void) {

@@ -179,6 +179,24 @@ int multipliers_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *s
 #define multipliers_SZ_RES 1
 #define multipliers_SZ_IW 0
 #define multipliers_SZ_W 0
+int inverse_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int inverse_dynamics_checkout(void);
+void inverse_dynamics_release(int mem);
+void inverse_dynamics_incref(void);
+void inverse_dynamics_decref(void);
+casadi_int inverse_dynamics_n_in(void);
+casadi_int inverse_dynamics_n_out(void);
+casadi_real inverse_dynamics_default_in(casadi_int i);
+const char* inverse_dynamics_name_in(casadi_int i);
+const char* inverse_dynamics_name_out(casadi_int i);
+const casadi_int* inverse_dynamics_sparsity_in(casadi_int i);
+const casadi_int* inverse_dynamics_sparsity_out(casadi_int i);
+int inverse_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int inverse_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define inverse_dynamics_SZ_ARG 4
+#define inverse_dynamics_SZ_RES 1
+#define inverse_dynamics_SZ_IW 0
+#define inverse_dynamics_SZ_W 0
 int projected_bias(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int projected_bias_checkout(void);
 void projected_bias_release(int mem);

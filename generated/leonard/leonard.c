@@ -42,6 +42,7 @@ extern "C" {
 #define casadi_f18 CASADI_PREFIX(f18)
 #define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
+#define casadi_f20 CASADI_PREFIX(f20)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
@@ -1840,8 +1841,155 @@ CASADI_SYMBOL_EXPORT int multipliers_motor_work_bytes(casadi_int *sz_arg, casadi
   return 0;
 }
 
-/* motor_voltage:(q[3],qd[3],u[2],p[14])->(V[2]) */
+/* inverse_dynamics:(q[3],qd[3],qdd[3],p[14])->(tau[3]) */
 static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13;
+  a00=arg[3]? arg[3][0] : 0;
+  a01=arg[2]? arg[2][0] : 0;
+  a02=(a00*a01);
+  a03=arg[0]? arg[0][2] : 0;
+  a04=cos(a03);
+  a05=arg[3]? arg[3][5] : 0;
+  a06=(a05*a00);
+  a07=(a04*a06);
+  a08=arg[2]? arg[2][2] : 0;
+  a09=(a07*a08);
+  a02=(a02+a09);
+  a09=arg[1]? arg[1][2] : 0;
+  a10=casadi_sq(a09);
+  a03=sin(a03);
+  a11=(a06*a03);
+  a12=(a10*a11);
+  a02=(a02-a12);
+  if (res[0]!=0) res[0][0]=a02;
+  a02=arg[2]? arg[2][1] : 0;
+  a12=(a00*a02);
+  a13=(a11*a08);
+  a12=(a12-a13);
+  a10=(a10*a07);
+  a12=(a12-a10);
+  if (res[0]!=0) res[0][1]=a12;
+  a07=(a07*a01);
+  a11=(a11*a02);
+  a07=(a07-a11);
+  a11=8.3333333333333329e-02;
+  a02=arg[3]? arg[3][1] : 0;
+  a02=casadi_sq(a02);
+  a01=arg[3]? arg[3][2] : 0;
+  a01=casadi_sq(a01);
+  a02=(a02+a01);
+  a02=(a00*a02);
+  a11=(a11*a02);
+  a02=casadi_sq(a05);
+  a02=(a02*a00);
+  a11=(a11+a02);
+  a11=(a11*a08);
+  a07=(a07+a11);
+  a11=5.0000000000000000e-01;
+  a11=(a11*a00);
+  a00=arg[1]? arg[1][1] : 0;
+  a04=(a04*a00);
+  a05=(a05*a09);
+  a00=(a04*a05);
+  a08=arg[1]? arg[1][0] : 0;
+  a03=(a03*a08);
+  a08=(a03*a05);
+  a00=(a00+a08);
+  a08=(a04+a03);
+  a05=(a05*a08);
+  a00=(a00+a05);
+  a11=(a11*a00);
+  a03=(a03*a09);
+  a03=(a06*a03);
+  a04=(a04*a09);
+  a06=(a06*a04);
+  a03=(a03+a06);
+  a11=(a11-a03);
+  a07=(a07+a11);
+  if (res[0]!=0) res[0][2]=a07;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f11(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void inverse_dynamics_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int inverse_dynamics_n_in(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_int inverse_dynamics_n_out(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_real inverse_dynamics_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* inverse_dynamics_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "q";
+    case 1: return "qd";
+    case 2: return "qdd";
+    case 3: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* inverse_dynamics_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "tau";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* inverse_dynamics_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* inverse_dynamics_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 4;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int inverse_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 4*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* motor_voltage:(q[3],qd[3],u[2],p[14])->(V[2]) */
+static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8, a9;
   a0=arg[3]? arg[3][13] : 0;
   a1=arg[3]? arg[3][10] : 0;
@@ -1890,7 +2038,7 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int motor_voltage(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f11(arg, res, iw, w, mem);
+  return casadi_f12(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int motor_voltage_checkout(void) {
@@ -1967,7 +2115,7 @@ CASADI_SYMBOL_EXPORT int motor_voltage_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* sensor:(q[3],p[14])->(sensor[2]) */
-static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3;
   a0=arg[0]? arg[0][0] : 0;
   a1=arg[1]? arg[1][6] : 0;
@@ -1985,7 +2133,7 @@ static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int sensor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f12(arg, res, iw, w, mem);
+  return casadi_f13(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int sensor_checkout(void) {
@@ -2058,7 +2206,7 @@ CASADI_SYMBOL_EXPORT int sensor_work_bytes(casadi_int *sz_arg, casadi_int* sz_re
 }
 
 /* wheel_rates:(q[3],qd[3],p[14])->(wheel_rates[2]) */
-static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3;
   a0=5.0000000000000000e-01;
   a1=arg[2]? arg[2][2] : 0;
@@ -2084,7 +2232,7 @@ static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int wheel_rates(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f13(arg, res, iw, w, mem);
+  return casadi_f14(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int wheel_rates_checkout(void) {
@@ -2159,7 +2307,7 @@ CASADI_SYMBOL_EXPORT int wheel_rates_work_bytes(casadi_int *sz_arg, casadi_int* 
 }
 
 /* linear_model:(p[14])->(F[5x5],G[5x2]) */
-static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
   a0=0.;
   if (res[0]!=0) res[0][0]=a0;
@@ -2235,7 +2383,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int linear_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f14(arg, res, iw, w, mem);
+  return casadi_f15(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int linear_model_checkout(void) {
@@ -2308,7 +2456,7 @@ CASADI_SYMBOL_EXPORT int linear_model_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* nominal_input:(p[14])->(u0[2]) */
-static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0;
   a0=0.;
   if (res[0]!=0) res[0][0]=a0;
@@ -2317,7 +2465,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int nominal_input(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f15(arg, res, iw, w, mem);
+  return casadi_f16(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int nominal_input_checkout(void) {
@@ -2388,7 +2536,7 @@ CASADI_SYMBOL_EXPORT int nominal_input_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* linear_model_motor:(p[14])->(F[5x5],G[5x2]) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25;
@@ -2521,7 +2669,7 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int linear_model_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f16(arg, res, iw, w, mem);
+  return casadi_f17(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int linear_model_motor_checkout(void) {
@@ -2594,7 +2742,7 @@ CASADI_SYMBOL_EXPORT int linear_model_motor_work_bytes(casadi_int *sz_arg, casad
 }
 
 /* nominal_input_motor:(p[14])->(u0[2]) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3;
   a0=arg[0]? arg[0][13] : 0;
   a1=arg[0]? arg[0][7] : 0;
@@ -2616,7 +2764,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int nominal_input_motor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f17(arg, res, iw, w, mem);
+  return casadi_f18(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int nominal_input_motor_checkout(void) {
@@ -2687,7 +2835,7 @@ CASADI_SYMBOL_EXPORT int nominal_input_motor_work_bytes(casadi_int *sz_arg, casa
 }
 
 /* output_matrix:(p[14])->(H_gps[2x5],H_enc[4x5]) */
-static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4;
   a0=0.;
   if (res[0]!=0) res[0][0]=a0;
@@ -2733,7 +2881,7 @@ static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int output_matrix(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f18(arg, res, iw, w, mem);
+  return casadi_f19(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int output_matrix_checkout(void) {
@@ -2806,7 +2954,7 @@ CASADI_SYMBOL_EXPORT int output_matrix_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* constraint_force:(q[3],qd[3],u[2],p[14])->(lam) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24;
@@ -2943,7 +3091,7 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f19(arg, res, iw, w, mem);
+  return casadi_f20(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force_checkout(void) {

@@ -91,7 +91,7 @@ def test_non_planar_body_without_joints_skips_newton_euler_and_says_why():
     # a body leaving the plane goes through the spatial route; with no joint declared to hold it,
     # Newton-Euler lacks the reactions and says so
     assert "newton_euler" in d.skipped and "declare the joints (with axes)" in d.skipped["newton_euler"]
-    assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange"}
+    assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange", "articulated_body~lagrange"}
     assert max(r.residual for r in d.residuals) < 1e-10
 
 

@@ -68,7 +68,7 @@ def test_three_methods_agree_on_a_rolling_disc(holonomic, products):
     d = derive(disc(holonomic, products), samples=20)
     assert not d.skipped, d.skipped
     qdd = {r.pair for r in d.residuals if r.quantity == "qdd"}
-    assert qdd == {"kane~lagrange", "kane~newton_euler", "lagrange~newton_euler"}
+    assert qdd == {"kane~lagrange", "kane~newton_euler", "lagrange~newton_euler", "articulated_body~lagrange"}
     power = {r.pair for r in d.residuals if r.quantity == "power balance dT/dt = P"}
     assert power == {"kane~energy", "lagrange~energy", "newton_euler~energy"}   # per method
     assert max(r.residual for r in d.residuals) < 1e-10
@@ -236,4 +236,4 @@ def test_holonomic_constraint_declared_as_a_position_equation(tmp_path):
 def test_holonomic_constraint_without_a_reaction_skips_newton_euler():
     d = derive(cartesian_pendulum(reaction=False), samples=20)
     assert "declares no reaction" in d.skipped["newton_euler"]
-    assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange"}
+    assert {r.pair for r in d.residuals if r.quantity == "qdd"} == {"kane~lagrange", "articulated_body~lagrange"}
