@@ -1,0 +1,1 @@
+"""Model descriptions built in code for the tests (not shipped in derive/models)."""
