@@ -77,6 +77,7 @@ clean-lib:
 bench: $(STAMP) lib   ## side-by-side timings (never asserted in tests)
 	$(PY) bench/calls.py
 	$(PY) bench/derive_stages.py
+	$(PY) bench/scaling.py
 	$(PY) bench/leonard_sweep.py
 	@test -f bench/homer_robustness.py && $(PY) bench/homer_robustness.py || true
 	$(PY) -m pip install -q "do-mpc>=5" || echo "do-mpc not installable: its column is skipped"
