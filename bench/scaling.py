@@ -291,6 +291,10 @@ def print_targets(res: dict[int, dict], models_s: float | str | None) -> None:
     rows.append(["compiled forward dynamics per call (runtime, lib) faster than pin.aba at every n",
                  f"slower at n = {slower}" if slower else f"faster at n = {sorted(timed)}",
                  verdict(not slower if timed and len(timed) == len(res) else False if slower else None)])
+    floor_slower = [n for n, c in timed.items() if c["C loop"] >= c["pin.aba call"]]
+    rows.append(["  the same, generated C in a C loop against pin.aba from Python (no Python on our side)",
+                 f"slower at n = {floor_slower}" if floor_slower else f"faster at n = {sorted(timed)}",
+                 verdict(not floor_slower if timed and len(timed) == len(res) else False if floor_slower else None)])
     c40 = ok.get(40, {}).get("compile_all")
     rows.append(["40-link generated C compiles in < 60 s", fmt(c40, ".1f") if c40 is not None else
                  ("not run" if 40 not in res else "no C (derivation did not finish)"),

@@ -119,9 +119,9 @@ def test_chain_equals_pinocchio(generated, n):
     assert set(worst) >= {"M", "qdd/(eps cond M)"}
 
 
-def test_symbolic_chain_at_other_numbers_equals_pinocchio(generated):
+@pytest.mark.parametrize("n", [2, 5])
+def test_symbolic_chain_at_other_numbers_equals_pinocchio(generated, n):
     """Parameters are the model's: evaluated at another draw's numbers it is that draw's chain."""
-    n = 3
     other = chain.links(n, seed=OTHER_SEED)
     ours = generated(n, symbolic=True)
     vals = chain.parameter_values(other, g=9.5)
