@@ -378,7 +378,7 @@ def build(model: Model, sig, mode: str) -> Tree:
         coords = [k for k in range(n) if ca.depends_on(ca.vertcat(ca.vec(E), r), q[k])]
         for k in coords:
             if k in owner:
-                raise NotATree(f"coordinate {model.q[k]} moves both body {owner[k]!r} and body {b!r} relative to "
+                raise NotATree(f"coordinate {model.q[k].func} moves both body {owner[k]!r} and body {b!r} relative to "
                                "their parents")
             owner[k] = b
         vJ = ca.vertcat(_angular(E, q, qd), E @ ca.jtimes(r, q, qd))
@@ -387,7 +387,7 @@ def build(model: Model, sig, mode: str) -> Tree:
         cJ = ca.jtimes(S @ qd[coords], q, qd) if ca.depends_on(S, q) else None
         links.append(Link(b, index[pb] if pb != GROUND else -1, coords, E, r, S, cJ,
                           _spatial_inertia(model, b, origin[b], frames), loads.get(b)))
-    missing = [str(model.q[k]) for k in range(n) if k not in owner]
+    missing = [str(model.q[k].func) for k in range(n) if k not in owner]
     if missing:
         raise NotATree(f"coordinates {missing} move no body relative to its parent")
     for i, lk in enumerate(links):
