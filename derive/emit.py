@@ -7,6 +7,7 @@ whole model succeeded, so a failure (or a kill) leaves ``generated/`` as it was.
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -44,6 +45,7 @@ ROUTES = {
     "articulated_body": "articulated-body algorithm on the kinematic tree, constraints by the Schur complement",
     "composite_rigid_body": "composite-rigid-body algorithm on the kinematic tree",
     "recursive_newton_euler": "recursive Newton-Euler on the kinematic tree",
+    "partitioned": "the partitioned (reduced) dynamics and control laws built from the emitted M, h, D and A",
     "tree_energy": "Lagrange's terms of the kinetic energy built over the kinematic tree (derivatives by AD)",
 }
 
@@ -84,10 +86,11 @@ def build_functions(d: Derivation) -> list[Emitted]:
         pc = lag.pieces
         M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = sig.converter(d, "torque").matrices(
             [pc[k] for k in names[:-1]] + [sp.Matrix([pc["T"]])])
-    energy_route = "lagrange"
-    if "torque" in d.trees:  # the tree's O(n) energy graph gives O(n) derivatives
+    energy_route, mass_route = "lagrange", "lagrange"
+    if "torque" in d.trees:  # the tree's O(n) energy graph gives O(n) derivatives; CRBA the mass matrix
         pc = d.trees["torque"].pieces(sig, "torque")
         G, Mdot_qd, Tk, energy_route = pc["G"], pc["Mdot_qd"], pc["T"], "tree_energy"
+        M, mass_route = pc["M"], "composite_rigid_body"
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc, route="lagrange"):
@@ -97,11 +100,8 @@ def build_functions(d: Derivation) -> list[Emitted]:
         out.append(Emitted(f, doc, route))
 
     trees = d.trees
-    if "torque" in trees:
-        add("mass_matrix", [("q", q), ("p", p)], [("M", trees["torque"].pieces(sig, "torque")["M"])],
-            "Mass matrix M(q) of the generalized coordinates.", "composite_rigid_body")
-    else:
-        add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.")
+    add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.",
+        mass_route)
     if m:
         add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.", "kinematics")
         add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.", "kinematics")
@@ -151,7 +151,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
     h = Mdot_qd - G - Q0
     _inverse_dynamics_functions(d, sig, M, h, add)
     if md.partition is not None:
-        _partition_functions(md, sig, M, h, D, A, Adot_qd, add)
+        _partition_functions(md, sig, M, h, D, A, Adot_qd, functools.partial(add, route="partitioned"))
     if md.motors:
         _motor_functions(d, sig, add)
     _output_functions(d, sig, add)

@@ -43,6 +43,55 @@ class NotATree(Exception):
 
 
 @dataclass
+class RigidInertia:
+    """A rigid body's spatial inertia about a point: mass ``m``, first moment ``h = m c`` (c: mass
+    centre from the point) and the rotational inertia ``Ibar`` about the point (3x3 symmetric).
+
+    Kept as these ten numbers rather than a 6x6 matrix: products with motion vectors and the
+    change of frame cost about a third (composite inertias stay rigid-body inertias)."""
+
+    m: ca.SX
+    h: ca.SX
+    Ibar: ca.SX
+
+    def matrix(self) -> ca.SX:
+        """[[Ibar, h~], [h~^T, m 1]]."""
+        hx = ca.skew(self.h)
+        out = ca.SX.zeros(6, 6)
+        out[:3, :3] = self.Ibar
+        out[:3, 3:] = hx
+        out[3:, :3] = -hx
+        out[3:, 3:] = self.m * ca.SX.eye(3)
+        return out
+
+    def times(self, v: ca.SX) -> ca.SX:
+        """I v for a motion vector (the momentum)."""
+        w, lin = v[:3], v[3:]
+        return ca.vertcat(self.Ibar @ w + ca.cross(self.h, lin), self.m * lin - ca.cross(self.h, w))
+
+    def __add__(self, other: RigidInertia) -> RigidInertia:
+        return RigidInertia(self.m + other.m, self.h + other.h, self.Ibar + other.Ibar)
+
+    def up(self, link: Link) -> RigidInertia:
+        """X^T I X: the same body's inertia about the parent's origin, in the parent's components."""
+        E, r = link.E, link.r
+        h1 = E.T @ self.h
+        I1 = _sym(E.T @ (self.Ibar @ E))
+        # moving the reference point by r: Ibar + m r~ r~^T + r~ h~^T + h~ r~^T,
+        # with r~ h~ = h r^T - (r . h) 1 and r~ r~^T = (r . r) 1 - r r^T
+        rh = ca.dot(r, h1)
+        rr = ca.dot(r, r)
+        out = ca.SX.zeros(3, 3)
+        for i in range(3):
+            for j in range(i, 3):
+                shift = -(h1[i] * r[j] + r[i] * h1[j]) - self.m * r[i] * r[j]
+                if i == j:
+                    shift = shift + 2 * rh + self.m * rr
+                out[i, j] = out[j, i] = I1[i, j] + shift
+        return RigidInertia(self.m, h1 + self.m * r, out)
+
+
+@dataclass
 class Link:
     """One body of the tree and the joint that connects it to its parent."""
 
@@ -53,7 +102,7 @@ class Link:
     r: ca.SX  # 3x1, child origin from parent origin, parent components
     S: ca.SX  # 6 x k motion subspace, child components
     cJ: ca.SX | None  # 6x1 velocity product S' qd of the joint (None when S is constant)
-    inertia: ca.SX  # 6x6 spatial inertia about the child origin, child components
+    inertia: RigidInertia  # about the child origin, child components
     fext: ca.SX | None  # 6x1 spatial force of the mode's loads on the body, child components (None: no load)
     children: list[int] = field(default_factory=list)
 
@@ -157,7 +206,7 @@ class Tree:
     # ---- the algorithms -----------------------------------------------------------------
     def articulated(self) -> list:
         """Articulated inertias (q only): per link (U, Dinv, Ia) with Ia the inertia passed to the parent."""
-        IA = [lk.inertia for lk in self.links]
+        IA = [lk.inertia.matrix() for lk in self.links]
         out: list = [None] * len(self.links)
         for i in reversed(range(len(self.links))):
             lk = self.links[i]
@@ -182,7 +231,7 @@ class Tree:
         v, c = self._velocities(qd)
         pA = []
         for i, lk in enumerate(self.links):
-            p = self.cross_force(v[i], lk.inertia @ v[i]) if qd is not None else ca.SX.zeros(6, 1)
+            p = self.cross_force(v[i], lk.inertia.times(v[i])) if qd is not None else ca.SX.zeros(6, 1)
             if loads and lk.fext is not None:
                 p = p - lk.fext
             pA.append(p)
@@ -211,7 +260,7 @@ class Tree:
     def kinetic_energy(self, qd: ca.SX) -> ca.SX:
         """T = sum 1/2 v^T I v over the bodies (an O(n) graph, so its AD derivatives are O(n) too)."""
         v, _ = self._velocities(qd)
-        return sum((0.5 * ca.dot(v[i], lk.inertia @ v[i]) for i, lk in enumerate(self.links)), ca.SX(0))
+        return sum((0.5 * ca.dot(v[i], lk.inertia.times(v[i])) for i, lk in enumerate(self.links)), ca.SX(0))
 
     def mass_matrix(self) -> ca.SX:
         """M(q) by the composite-rigid-body algorithm."""
@@ -219,10 +268,10 @@ class Tree:
         for i in reversed(range(len(self.links))):
             lk = self.links[i]
             if lk.parent >= 0:
-                Ic[lk.parent] = Ic[lk.parent] + self.inertia_up(lk, Ic[i])
+                Ic[lk.parent] = Ic[lk.parent] + Ic[i].up(lk)
         M = ca.SX.zeros(self.n, self.n)
         for i, lk in enumerate(self.links):
-            F = Ic[i] @ lk.S
+            F = ca.horzcat(*[Ic[i].times(lk.S[:, j]) for j in range(lk.S.shape[1])])
             M[lk.coords, lk.coords] = _sym(lk.S.T @ F)
             j = i
             while self.links[j].parent >= 0:
@@ -243,9 +292,9 @@ class Tree:
             a[i] = self.motion(lk, a0 if lk.parent < 0 else a[lk.parent]) + c[i]
             if qdd is not None:
                 a[i] = a[i] + lk.S @ qdd[lk.coords]
-            f[i] = lk.inertia @ a[i]
+            f[i] = lk.inertia.times(a[i])
             if qd is not None:
-                f[i] = f[i] + self.cross_force(v[i], lk.inertia @ v[i])
+                f[i] = f[i] + self.cross_force(v[i], lk.inertia.times(v[i]))
             if loads and lk.fext is not None:
                 f[i] = f[i] - lk.fext
         tau = ca.SX.zeros(self.n, 1)
@@ -442,19 +491,14 @@ def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) 
     return S
 
 
-def _spatial_inertia(model: Model, body: str, origin: Point, frames: _Frames) -> ca.SX:
-    """[[Ic + m c~ c~^T, m c~], [m c~^T, m 1]] about ``origin`` in the body's frame (c: mass centre from origin)."""
+def _spatial_inertia(model: Model, body: str, origin: Point, frames: _Frames) -> RigidInertia:
+    """The body's inertia about ``origin`` in its frame: Ibar = Ic + m c~ c~^T, h = m c (c: mass centre from origin)."""
     b = model.body_named(body)
     m = frames.low.scalars([b.mass])
     c = frames.offset(b.masscenter, origin, b.frame)
     Ic = _sym(frames.dyadic(b.inertia, b.frame))
     cx = ca.skew(c)
-    out = ca.SX.zeros(6, 6)
-    out[:3, :3] = _sym(Ic - m * (cx @ cx))
-    out[:3, 3:] = m * cx
-    out[3:, :3] = -m * cx
-    out[3:, 3:] = m * ca.SX.eye(3)
-    return out
+    return RigidInertia(m, m * c, _sym(Ic - m * (cx @ cx)))
 
 
 def _loads(model: Model, mode: str, frames: _Frames, origin: dict, frame_of: dict) -> dict:
