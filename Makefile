@@ -11,10 +11,12 @@ LOCK   := constraints.txt
 EXTRAS := derive,test,docs,lint
 comma  := ,
 LATEST := .venv-latest
-MODELS := $(notdir $(patsubst %/manifest.json,%,$(wildcard generated/*/manifest.json)))
+GENERATED ?= generated
+MODELS := $(notdir $(patsubst %/manifest.json,%,$(wildcard $(GENERATED)/*/manifest.json)))
 SOURCES := $(filter-out __init__,$(basename $(notdir $(wildcard derive/models/*.py))))
 TMPGEN := $(shell mktemp -u /tmp/eomc-check-XXXXXX)
 
+.DELETE_ON_ERROR:
 .PHONY: demo test test-all test-latest lock docs models check-generated lib bench reports clean-lib help
 
 help:
@@ -62,17 +64,37 @@ models: $(STAMP)   ## regenerate generated/ (skips models whose derive/ sources 
 check-generated: $(STAMP)   ## regenerate into a temp folder and compare byte for byte
 	$(PY) -m derive --force --out $(TMPGEN)
 	@test "$(sort $(MODELS))" = "$(sort $(SOURCES))" || { echo "generated/ holds [$(MODELS)] but derive/models has [$(SOURCES)]: run make models"; rm -rf $(TMPGEN); exit 1; }
-	@for m in $(SOURCES); do diff -r generated/$$m $(TMPGEN)/$$m -x 'lib*' -x '__pycache__' -x 'timings.json' || { echo "generated/$$m is not current: run make models"; rm -rf $(TMPGEN); exit 1; }; done
+	@for m in $(SOURCES); do diff -r $(GENERATED)/$$m $(TMPGEN)/$$m -x 'lib*' -x '*.o' -x '__pycache__' -x 'timings.json' || { echo "$(GENERATED)/$$m is not current: run make models"; rm -rf $(TMPGEN); exit 1; }; done
 	@rm -rf $(TMPGEN); echo "generated/ is current"
 
+# make lib: every generated C file (one per function) into its object beside it, linked into
+# generated/<m>/lib<m>.so and stamped with the sha256sum of the C sources it was built from (the runtime
+# compares the stamp with the manifest). Make rebuilds only the objects whose C changed (regeneration keeps
+# the modification time of a file whose bytes did not change); the sub-make runs -j$(LIB_JOBS) unless
+# make was given -j.
+LIB_CC     ?= gcc
+LIB_CFLAGS ?= -O3 -fPIC -Wall
+LIB_JOBS   ?= $(shell nproc 2>/dev/null || echo 2)
+LIBS := $(foreach m,$(MODELS),$(GENERATED)/$(m)/lib$(m).so)
+
 lib:   ## compile each model's generated C into a shared library the runtime picks up
-	@for m in $(MODELS); do \
-	  gcc -O3 -fPIC -shared -Wall -o generated/$$m/lib$$m.so generated/$$m/$$m.c -lm && \
-	  sha256sum generated/$$m/$$m.c | cut -d' ' -f1 > generated/$$m/lib$$m.so.sha256 && echo "built generated/$$m/lib$$m.so" || exit 1; \
-	done
+	@$(MAKE) --no-print-directory $(if $(filter -j%,$(MAKEFLAGS)),,-j$(LIB_JOBS)) $(LIBS:=.sha256)
+
+$(foreach m,$(MODELS),$(eval $(GENERATED)/$(m)/lib$(m).so: $(patsubst %.c,%.o,$(wildcard $(GENERATED)/$(m)/*.c))))
+
+$(GENERATED)/%.o: $(GENERATED)/%.c
+	$(LIB_CC) $(LIB_CFLAGS) -c -o $@ $<
+
+$(LIBS):
+	@rm -f $@.sha256
+	$(LIB_CC) -shared -o $@.tmp $^ -lm && mv -f $@.tmp $@
+
+%.so.sha256: %.so
+	@cd $(@D) && sha256sum $(notdir $(sort $(wildcard $(@D)/*.c))) > $(@F).tmp && mv -f $(@F).tmp $(@F)
+	@echo "built $<"
 
 clean-lib:
-	rm -f generated/*/lib*.so generated/*/lib*.so.sha256
+	rm -f $(GENERATED)/*/lib*.so $(GENERATED)/*/lib*.so.tmp $(GENERATED)/*/lib*.so.sha256 $(GENERATED)/*/*.o
 
 bench: $(STAMP) lib   ## side-by-side timings (never asserted in tests)
 	$(PY) bench/calls.py

@@ -1,4 +1,4 @@
-"""Emission to ``generated/<model>/``: CasADi functions, C source and header, manifest.
+"""Emission to ``generated/<model>/``: CasADi functions, C sources and headers, manifest.
 
 Everything is written to a staging folder beside the target and swapped in only when the
 whole model succeeded, so a failure (or a kill) leaves ``generated/`` as it was.
@@ -18,7 +18,7 @@ from pathlib import Path
 import casadi as ca
 import sympy as sp
 
-from . import laws, partition
+from . import codegen, laws, partition
 from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
@@ -277,7 +277,7 @@ def _residual_bound(r: float) -> str:
     return f"1e{math.ceil(math.log10(r))}"
 
 
-def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
+def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> dict:
     md = d.model
 
     def sig(f, i, out):
@@ -304,15 +304,16 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],
-                       "file": f"{e.function.name()}.casadi"} for e in funcs],
+                       "file": f"{e.function.name()}.casadi", "c_source": f"{e.function.name()}.c"}
+                      for e in funcs],
         "linearization": {mode: _linearization_entry(md, mode, lin) for mode, lin in sorted(d.linear.items())},
         "methods": sorted({meth for meth, _ in d.equations}),
         "methods_skipped": d.skipped,
         "crosscheck": [{"mode": r.mode, "pair": r.pair, "quantity": r.quantity,
                         "residual_below": _residual_bound(r.residual)}
                        for r in d.residuals],
-        "c_source": f"{md.name}.c",
-        "c_sha256": c_sha,
+        "c_header": f"{md.name}.h",
+        "c_sources": c_sources,  # what lib<model>.so is built from (`make lib` stamps it with these hashes)
         "sources": source_hashes(md.name),
         "versions": {"casadi": ca.__version__, "sympy": sp.__version__},  # type: ignore[attr-defined]
     }
@@ -350,13 +351,8 @@ def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
         t0 = time.perf_counter()
         for e in funcs:
             e.function.save(str(stage / f"{e.function.name()}.casadi"))
-        cg = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double",
-                                            "casadi_int": "long long int"})
-        for e in funcs:
-            cg.add(e.function)
-        cg.generate(str(stage) + os.sep)
-        c_sha = hashlib.sha256((stage / f"{name}.c").read_bytes()).hexdigest()
-        man = manifest(d, funcs, c_sha)
+        c_sources = codegen.write_c([e.function for e in funcs], name, stage)
+        man = manifest(d, funcs, c_sources)
         man["files"] = {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(stage.iterdir())}
         (stage / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=False) + "\n")
         d.timings["emission: files and C code"] = time.perf_counter() - t0
@@ -379,13 +375,32 @@ def write_timings(d: Derivation, folder: Path) -> None:
 
 
 def _keep_current_library(stage: Path, target: Path) -> None:
-    """A compiled library built from the same C source stays valid: carry it over."""
+    """Keep what ``make lib`` built from C that did not change, so it recompiles only the rest.
+
+    A C file or header with the same bytes keeps its old modification time and its object file;
+    the library and its stamp are kept when the stamp lists exactly the new C sources.
+    """
+    if not target.is_dir():
+        return
+    for new in sorted([*stage.glob("*.c"), *stage.glob("*.h")]):
+        old = target / new.name
+        if old.is_file() and old.read_bytes() == new.read_bytes():
+            st = old.stat()
+            os.utime(new, ns=(st.st_atime_ns, st.st_mtime_ns))
+            obj = old.with_suffix(".o")
+            if new.suffix == ".c" and obj.is_file():
+                shutil.copy2(obj, stage / obj.name)
     name = target.name
-    stamp = target / f"lib{name}.so.sha256"
-    new_sha = hashlib.sha256((stage / f"{name}.c").read_bytes()).hexdigest()
-    if stamp.exists() and (target / f"lib{name}.so").exists() and stamp.read_text().split()[0] == new_sha:
-        for f in (f"lib{name}.so", f"lib{name}.so.sha256"):
-            shutil.copy2(target / f, stage / f)
+    lib, stamp = target / f"lib{name}.so", target / f"lib{name}.so.sha256"
+    sources = json.loads((stage / "manifest.json").read_text())["c_sources"]
+    if lib.is_file() and stamp.is_file() and stamp.read_text() == _library_stamp(sources):
+        for f in (lib, stamp):
+            shutil.copy2(f, stage / f.name)
+
+
+def _library_stamp(c_sources: dict[str, str]) -> str:
+    """The stamp ``make lib`` writes beside ``lib<model>.so``: ``sha256sum`` of its C sources by name."""
+    return "".join(f"{sha}  {f}\n" for f, sha in sorted(c_sources.items()))
 
 
 def _swap(stage: Path, target: Path) -> None:

@@ -12,7 +12,7 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
 
 Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
 skips CasADi's argument conversion (the bulk of a small call's cost). The compiled shared
-library (``make lib``) is used when present and built from the manifest's C source.
+library (``make lib``) is used when present and built from the manifest's C sources.
 """
 
 from __future__ import annotations
@@ -419,10 +419,33 @@ def _verify(folder: Path, man: dict, check_stale: bool) -> None:
 def _choose_backend(folder: Path, man: dict, backend: str) -> str:
     if backend not in ("auto", "lib", "casadi"):
         raise ValueError(f"backend must be 'auto', 'lib' or 'casadi', got {backend!r}")
-    lib, stamp = folder / f"lib{man['model']}.so", folder / f"lib{man['model']}.so.sha256"
-    current = lib.exists() and stamp.exists() and stamp.read_text().split()[0] == man["c_sha256"]
-    if backend == "lib" and not current:
-        raise GeneratedModelError(f"{folder.name}: no compiled library built from the current C source; run `make lib`")
+    why_not = _library_mismatch(folder, man)
+    if backend == "lib" and why_not:
+        raise GeneratedModelError(f"{folder.name}: {why_not}")
     if backend == "auto":
-        return "lib" if current else "casadi"
+        return "casadi" if why_not else "lib"
     return backend
+
+
+def _library_mismatch(folder: Path, man: dict) -> str:
+    """Why ``lib<model>.so`` cannot stand in for the manifest's functions ('' when it can).
+
+    ``make lib`` stamps the library with the ``sha256sum`` of the C files it compiled; every C source
+    the manifest lists must be there with its hash, and nothing else.
+    """
+    name = man["model"]
+    lib, stamp = folder / f"lib{name}.so", folder / f"lib{name}.so.sha256"
+    if "c_sources" not in man:
+        return "its manifest lists no C sources (written by an older derive); run `make models`, then `make lib`"
+    if not lib.exists() or not stamp.exists():
+        return f"no compiled library lib{name}.so (with its stamp); run `make lib`"
+    built = {f: sha for sha, _, f in (line.partition("  ") for line in stamp.read_text().splitlines())}
+    stale = sorted(f for f, sha in man["c_sources"].items() if built.get(f) != sha)
+    extra = sorted(set(built) - set(man["c_sources"]))
+    if stale:
+        return (f"lib{name}.so was not built from the current {', '.join(stale[:5])}"
+                f"{f' and {len(stale) - 5} more C files' if len(stale) > 5 else ''}; run `make lib`")
+    if extra:
+        return (f"lib{name}.so was built from C files the manifest does not list ({', '.join(extra)}): remove "
+                f"them from {folder} and run `make lib`")
+    return ""

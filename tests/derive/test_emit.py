@@ -76,7 +76,7 @@ def test_regeneration_is_deterministic_and_generated_is_current(tmp_path, name):
     fresh = [f for f in sorted((out / name).iterdir()) if f.name != TIMINGS]
     for f in fresh:
         assert f.read_bytes() == (ours / f.name).read_bytes(), f"generated/{name}/{f.name} is not current"
-    listed = {f.name for f in ours.iterdir() if not f.name.startswith("lib") and f.name != TIMINGS}
+    listed = {f.name for f in ours.iterdir() if not f.name.startswith("lib") and f.suffix != ".o" and f.name != TIMINGS}
     assert listed == {f.name for f in fresh}
     assert set(json.loads((out / name / TIMINGS).read_text())["seconds"]) >= {"cross-check", "emission: functions"}
 
@@ -115,20 +115,98 @@ def test_killed_regeneration_leaves_generated_unchanged(tmp_path):
     assert not list(out.glob(".staging-*")) and not (out / "leonard" / "marker.txt").exists()
 
 
+LEONARD = REPO / "generated" / "leonard"
+
+
+def _c_sources(folder: Path) -> list[Path]:
+    return [folder / f for f in json.loads((folder / "manifest.json").read_text())["c_sources"]]
+
+
+def _make_lib(root: Path, *flags: str) -> list[str]:
+    """``make lib`` on the models in ``root``; returns the C files it compiled."""
+    res = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "lib", f"GENERATED={root}", *flags],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return sorted(Path(line.split()[-1]).name for line in res.stdout.splitlines() if " -c -o " in line)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make")
+def test_regeneration_keeps_what_make_lib_built_from_unchanged_c(tmp_path):
+    """A regeneration keeps the objects (and modification times) of unchanged C: make recompiles only the rest."""
+    import runtime
+
+    out = tmp_path / "gen"
+    shutil.copytree(REPO / "generated" / "leonard", out / "leonard", ignore=shutil.ignore_patterns("lib*", "*.o"))
+    assert len(_make_lib(out)) == 20
+    src = out / "leonard" / "mass_matrix.c"
+    src.write_text(src.read_text() + "/* an older derive */\n")
+    assert _make_lib(out) == ["mass_matrix.c"]
+    subprocess.run([sys.executable, "-m", "derive", "leonard", "--force", "--out", str(out)], check=True, cwd=REPO,
+                   capture_output=True)
+    with pytest.raises(runtime.GeneratedModelError, match="make lib"):  # built from the other mass_matrix.c
+        runtime.load("leonard", root=out, backend="lib")
+    assert _make_lib(out, "-n") == ["mass_matrix.c"]
+    assert _make_lib(out) == ["mass_matrix.c"] and _make_lib(out, "-n") == []
+    assert runtime.load("leonard", root=out, backend="lib").backend == "lib"
+
+
 @pytest.fixture(scope="module")
 def compiled_leonard(tmp_path_factory):
-    folder = REPO / "generated" / "leonard"
+    """All of Leonard's C files (one per function) linked into one library, warnings as errors."""
     so = tmp_path_factory.mktemp("lib") / "libleonard.so"
     res = subprocess.run(["gcc", "-O2", "-fPIC", "-shared", "-Wall", "-Werror", "-o", str(so),
-                          str(folder / "leonard.c"), "-lm"], capture_output=True, text=True)
+                          *map(str, _c_sources(LEONARD)), "-lm"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     return so
 
 
-def test_c_source_compiles_without_warnings(tmp_path):
-    res = subprocess.run(["gcc", "-c", "-Wall", "-o", str(tmp_path / "l.o"),
-                          str(REPO / "generated" / "leonard" / "leonard.c")], capture_output=True, text=True)
-    assert res.returncode == 0 and res.stderr == "", res.stderr
+def test_c_sources_are_one_per_function_and_compile_without_warnings(tmp_path, leonard):
+    man = leonard.manifest
+    assert [f["c_source"] for f in man["functions"]] == [f"{f}.c" for f in leonard.functions]
+    assert sorted(man["c_sources"]) == sorted(f["c_source"] for f in man["functions"])
+    for src in _c_sources(LEONARD):
+        assert hashlib.sha256(src.read_bytes()).hexdigest() == man["c_sources"][src.name] == man["files"][src.name]
+        res = subprocess.run(["gcc", "-c", "-Wall", "-o", str(tmp_path / "f.o"), str(src)], capture_output=True,
+                             text=True)
+        assert res.returncode == 0 and res.stderr == "", (src.name, res.stderr)
+
+
+def test_c_symbols_are_unique_across_files(tmp_path, leonard):
+    """Every global symbol is defined by one file only, and each function's entry points by its own."""
+    owner: dict[str, str] = {}
+    for src in _c_sources(LEONARD):
+        obj = tmp_path / f"{src.stem}.o"
+        subprocess.run(["gcc", "-c", "-o", str(obj), str(src)], check=True)
+        nm = subprocess.run(["nm", "-g", "--defined-only", str(obj)], capture_output=True, text=True, check=True)
+        for sym in (line.split()[-1] for line in nm.stdout.splitlines()):
+            assert sym not in owner, f"{sym} defined by {owner.get(sym)} and {src.name}"
+            owner[sym] = src.name
+    for name in leonard.functions:
+        for entry in ("", "_work", "_n_in", "_sparsity_out", "_checkout", "_release"):
+            assert owner[name + entry] == f"{name}.c"
+
+
+def test_model_header_declares_every_function(tmp_path, leonard):
+    """One header for the C user: a program calling every function's size query compiles and links."""
+    main = tmp_path / "main.c"
+    calls = "".join(f"  n += {f}_n_in() + {f}_SZ_ARG;\n" for f in leonard.functions)
+    main.write_text(f'#include "leonard.h"\nint main(void) {{\n  long long n = 0;\n{calls}  return n < 0;\n}}\n')
+    res = subprocess.run(["gcc", "-std=c99", "-Wall", "-Werror", f"-I{LEONARD}", "-o", str(tmp_path / "main"),
+                          str(main), *map(str, _c_sources(LEONARD)), "-lm"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert subprocess.run([str(tmp_path / "main")]).returncode == 0
+
+
+def test_clashing_c_symbols_are_refused(tmp_path):
+    from derive import codegen
+
+    x = ca.SX.sym("x")
+    f = ca.Function("a", [x], [ca.sin(x) ** 2])  # its C has a helper a_sq
+    g = ca.Function("a_sq", [x], [x])
+    with pytest.raises(ValueError, match=r"'a_sq' is defined by both a.c and a_sq.c"):
+        codegen.write_c([f, g], "m", tmp_path)
+    with pytest.raises(ValueError, match=r"model 'a' has a function of the same name"):
+        codegen.write_c([f], "a", tmp_path)
 
 
 def test_compiled_c_equals_casadi_functions(compiled_leonard, leonard):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -103,7 +104,7 @@ def test_bad_parameters(leonard):
 @pytest.fixture()
 def copy(tmp_path):
     dst = tmp_path / "leonard"
-    shutil.copytree(REPO / "generated" / "leonard", dst, ignore=shutil.ignore_patterns("lib*"))
+    shutil.copytree(REPO / "generated" / "leonard", dst, ignore=shutil.ignore_patterns("lib*", "*.o"))
     return dst
 
 
@@ -173,21 +174,56 @@ def test_manifest_records_what_it_should(leonard):
                                                       "k_E", "J", "f_V", "N"]
 
 
+def _make_lib(folder: Path, *flags: str) -> str:
+    """``make lib`` on the generated models in ``folder``'s parent; returns what make printed."""
+    res = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "lib", f"GENERATED={folder.parent}",
+                          *flags], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return res.stdout
+
+
+def _compiled(make_output: str) -> list[str]:
+    """The C files make compiled (its ``gcc ... -c -o x.o x.c`` lines)."""
+    return sorted(Path(line.split()[-1]).name for line in make_output.splitlines() if " -c -o " in line)
+
+
+def _regenerate_one(folder: Path, c_file: str) -> None:
+    """What a regeneration that changes one function's C does: new bytes, new hashes in the manifest."""
+    src = folder / c_file
+    src.write_text(src.read_text() + "/* regenerated */\n")
+    sha = hashlib.sha256(src.read_bytes()).hexdigest()
+    _edit_manifest(folder, files=lambda m: {**m["files"], c_file: sha},
+                   c_sources=lambda m: {**m["c_sources"], c_file: sha})
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make")
 def test_compiled_library_backend(copy):
-    so = copy / "libleonard.so"
-    subprocess.run(["gcc", "-O2", "-fPIC", "-shared", "-o", str(so), str(copy / "leonard.c"), "-lm"], check=True)
-    m_casadi = runtime.load("leonard", root=copy.parent)  # no stamp yet: not trusted
+    m_casadi = runtime.load("leonard", root=copy.parent)  # nothing compiled yet
     assert m_casadi.backend == "casadi"
-    with pytest.raises(GeneratedModelError, match=r"make lib"):
+    with pytest.raises(GeneratedModelError, match=r"no compiled library libleonard.so.*make lib"):
         runtime.load("leonard", root=copy.parent, backend="lib")
-    (copy / "libleonard.so.sha256").write_text(json.loads((copy / "manifest.json").read_text())["c_sha256"] + "\n")
+    out = _make_lib(copy)
+    assert _compiled(out) == sorted(json.loads((copy / "manifest.json").read_text())["c_sources"])  # one per function
     m_lib = runtime.load("leonard", root=copy.parent)
     assert m_lib.backend == "lib"
     np.testing.assert_allclose(m_lib.forward_dynamics(Q, QD, U), m_casadi.forward_dynamics(Q, QD, U), rtol=1e-13)
     F1, _ = m_lib.linear_model()
     np.testing.assert_allclose(F1, m_casadi.linear_model()[0], rtol=1e-13)
-    (copy / "libleonard.so.sha256").write_text("0" * 64)  # built from another C source: ignored
+    # built once, nothing to do the second time
+    assert _compiled(_make_lib(copy, "-n")) == [] and "gcc" not in _make_lib(copy, "-n")
+
+    # one function's C changes: the library is stale, and make recompiles that file only
+    _regenerate_one(copy, "mass_matrix.c")
+    with pytest.raises(GeneratedModelError, match=r"not built from the current mass_matrix.c; run `make lib`"):
+        runtime.load("leonard", root=copy.parent, backend="lib")
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
+    assert _compiled(_make_lib(copy)) == ["mass_matrix.c"]
+    assert runtime.load("leonard", root=copy.parent, backend="lib").backend == "lib"
+
+    (copy / "libleonard.so.sha256").write_text("0" * 64 + "  other.c\n")  # built from other C sources: ignored
+    assert runtime.load("leonard", root=copy.parent).backend == "casadi"
+    with pytest.raises(GeneratedModelError, match=r"not built from the current constraint_bias.c, .* and 15 more"):
+        runtime.load("leonard", root=copy.parent, backend="lib")
 
 
 def test_concurrent_calls_are_correct(leonard):
