@@ -1,4 +1,5 @@
-# Build the embedding example against generated/homer's C source (no CasADi needed).
+# Build the embedding example against generated/homer's C (no CasADi needed): the header homer.h and the
+# C files of the two functions it calls (one C file per generated function).
 #   make                      -> ./homer_embed
 #   make run                  -> build and evaluate at a sample state
 #   make OUT=/tmp/homer_embed -> somewhere else (what tests/test_embed.py does)
@@ -7,13 +8,14 @@ OUT    ?= ./homer_embed
 CC     := gcc
 CFLAGS ?= -O2 -std=c99 -Wall -Werror=implicit-function-declaration
 LDLIBS ?= -lm
+SRCS   := $(GEN)/pd_control.c $(GEN)/forward_dynamics.c
 
 .PHONY: all clean run
 
 all: $(OUT)
 
-$(OUT): main.c $(GEN)/homer.c $(GEN)/homer.h
-	$(CC) $(CFLAGS) -I$(GEN) -o $@ main.c $(GEN)/homer.c $(LDLIBS)
+$(OUT): main.c $(SRCS) $(wildcard $(GEN)/*.h)
+	$(CC) $(CFLAGS) -I$(GEN) -o $@ main.c $(SRCS) $(LDLIBS)
 
 # a sample state: q, qd (zero: on the constraint manifold), q1dd_r, e, ed, Kp, Kd, p (the defaults)
 run: $(OUT)

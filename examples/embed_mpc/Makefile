@@ -16,6 +16,7 @@ OUT     ?= $(BUILD)/lane_change
 CC      := gcc
 CFLAGS  ?= -O3 -std=c99 -Wall -Werror
 LDLIBS  ?= -lm
+MODEL_C := $(GEN)/forward_dynamics_motor.c
 CTRL    := $(BUILD)/controller
 PYSRC   := export.py $(wildcard $(ROOT)/runtime/*.py $(ROOT)/runtime/*/*.py $(ROOT)/runtime/*/*/*.py) \
            $(wildcard $(ROOT)/runtime/mpc_export_c/*)
@@ -26,7 +27,7 @@ all: run
 
 build: $(OUT)
 
-$(BUILD)/exported: $(PYSRC) $(GEN)/leonard.c
+$(BUILD)/exported: $(PYSRC) $(GEN)/manifest.json
 	$(PY) export.py --horizon $(HORIZON) --steps $(STEPS) --out $(BUILD)
 	@touch $@
 
@@ -34,8 +35,8 @@ $(BUILD)/exported: $(PYSRC) $(GEN)/leonard.c
 $(CTRL)/libmpc.a: $(BUILD)/exported FORCE
 	$(MAKE) -s -C $(CTRL) CC=$(CC) CFLAGS="$(CFLAGS)" CPPFLAGS="$(CPPFLAGS)" libmpc.a
 
-$(OUT): main.c $(CTRL)/libmpc.a $(GEN)/leonard.c $(GEN)/leonard.h
-	$(CC) $(CPPFLAGS) $(CFLAGS) -I$(GEN) -I$(CTRL) -I$(BUILD) -o $@ main.c $(GEN)/leonard.c $(CTRL)/libmpc.a $(LDLIBS)
+$(OUT): main.c $(CTRL)/libmpc.a $(MODEL_C) $(wildcard $(GEN)/*.h)
+	$(CC) $(CPPFLAGS) $(CFLAGS) -I$(GEN) -I$(CTRL) -I$(BUILD) -o $@ main.c $(MODEL_C) $(CTRL)/libmpc.a $(LDLIBS)
 
 run: $(OUT)
 	$(OUT)
