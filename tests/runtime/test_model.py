@@ -226,6 +226,15 @@ def test_compiled_library_backend(copy):
         runtime.load("leonard", root=copy.parent, backend="lib")
 
 
+def test_manifest_without_c_sources_asks_for_regeneration(copy):
+    man = json.loads((copy / "manifest.json").read_text())
+    del man["c_sources"]  # what a derive before per-function C wrote (it had one <model>.c)
+    (copy / "manifest.json").write_text(json.dumps(man))
+    assert runtime.load("leonard", root=copy.parent).backend == "casadi"
+    with pytest.raises(GeneratedModelError, match=r"lists no C sources.*run `make models`, then `make lib`"):
+        runtime.load("leonard", root=copy.parent, backend="lib")
+
+
 def test_concurrent_calls_are_correct(leonard):
     """The buffers are shared per function; threads must still get their own results."""
     from concurrent.futures import ThreadPoolExecutor
