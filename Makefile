@@ -87,7 +87,8 @@ $(GENERATED)/%.o: $(GENERATED)/%.c
 
 $(LIBS):
 	@rm -f $@.sha256
-	$(LIB_CC) -shared -o $@.tmp $^ -lm && mv -f $@.tmp $@
+	@echo "link $@ ($(words $^) objects)"
+	@$(LIB_CC) -shared -o $@.tmp $^ -lm && mv -f $@.tmp $@
 
 %.so.sha256: %.so
 	@cd $(@D) && sha256sum $(notdir $(sort $(wildcard $(@D)/*.c))) > $(@F).tmp && mv -f $(@F).tmp $(@F)
