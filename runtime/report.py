@@ -20,23 +20,27 @@ Verdict rules (:data:`VERDICT_RULE`, stated at the top of every report):
   satisfies the bound, **differs** otherwise;
 * **not reproducible**: set by the study, with a one-line reason, when the thesis' own numbers
   are inconsistent or the inputs needed are not in the thesis;
-* **fitted**: a computation whose variant was chosen by fitting some of the thesis' numbers
-  names them; their reproductions count as "reproduced (fitted)", not as independent ones;
+* **fitted**: an option value chosen by fitting thesis numbers is declared so where it is
+  declared (:class:`Choice` with ``fitted_to``); every number computed under it, in any
+  computation, and every number of a computation that consumes such a computation's numbers,
+  counts as "reproduced (fitted)", naming the fitted choice, not as an independent reproduction;
 * **checks** are not reproductions: a comparison with one of our own baselines (a "baseline"
   column, never "thesis") or a bound that holds by construction. They hold or fail and are
   counted apart.
 
-A study may also set a verdict and reason itself for a qualitative claim (thesis value
-``None``).  The summary counts: reproduced (independent), reproduced (fitted), differs, not
+A study never sets a verdict: every scored thesis number comes from the study's ``thesis.json``
+with its printed text (and, for a number the thesis makes unreproducible, the reason), and the
+rule above scores it; a claim that no number states becomes a check.  The summary counts: reproduced (independent), reproduced (fitted), differs, not
 reproducible; and the checks that hold and fail.
 
 The JSON layout::
 
     {"model": ..., "title": ..., "verdict_rule": ..., "counts": {...}, "check_counts": {...},
-     "computations": [{"name", "variant", "why", "fitted"}],
+     "computations": [{"name", "variant", "why", "choices": [{"option", "value", "why",
+     "fitted_to"}], "inert", "consumes", "fitted"}],
      "entries": [{"id", "kind", "thesis", "printed", "baseline", "values", "default",
-     "computation", "fitted", "verdict", "rel_diff", "relation", "unit", "where", "reason",
-     "note", "group"}], "figures": [{"file", "caption"}], "sections": [...], "meta": {...}}
+     "computation", "fitted", "fitted_by", "verdict", "count", "rel_diff", "relation", "unit",
+     "where", "reason", "note", "group"}], "figures": [{"file", "caption"}], "sections": [...], "meta": {...}}
 """
 
 from __future__ import annotations
@@ -54,8 +58,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 __all__ = [
-    "VERDICTS", "COUNTS", "VERDICT_RULE", "Computation", "Entry", "Report", "ReportBuilder",
-    "judge", "rel_diff", "half_unit", "printed_tolerance", "new_figure", "load_thesis",
+    "VERDICTS", "COUNTS", "VERDICT_RULE", "Choice", "Computation", "Entry", "Report", "ReportBuilder",
+    "judge", "rel_diff", "half_unit", "printed_tolerance", "new_figure", "load_thesis", "thesis_entry",
 ]
 
 REPRODUCED, DIFFERS, NOT_REPRODUCIBLE = "reproduced", "differs", "not reproducible"
@@ -72,9 +76,11 @@ VERDICT_RULE = (
     "shown, never scored. reproduced: relation '=' within 5 % of the thesis value or half a "
     "unit of its last printed digit (from the printed text); '~' (about) within 10 % or half a "
     "unit; '<', '>' bounds satisfied. differs: otherwise. not reproducible: the thesis' own "
-    "numbers are inconsistent or its inputs are missing (reason given). A reproduction of a "
-    "number the declared variant was chosen by fitting counts as 'reproduced (fitted)', not "
-    "as independent. Checks (our own baselines, bounds that hold by construction) are not "
+    "numbers are inconsistent or its inputs are missing (reason given in the thesis file). An "
+    "option value chosen by fitting thesis numbers is declared as fitted; every reproduction "
+    "computed under it, or derived from numbers computed under it, counts as 'reproduced "
+    "(fitted)', naming the fitted choice, not as independent. Verdicts are never set by hand. "
+    "Checks (our own baselines, bounds that hold by construction) are not "
     "reproductions: they hold or fail and are counted apart.")
 
 
@@ -173,6 +179,47 @@ def judge(thesis: float | None, ours: float | None, relation: str = "=",
 
 # --------------------------------------------------------------------------- computations
 @dataclass(frozen=True)
+class Choice:
+    """One option's value a study computes under, declared once with how it was chosen.
+
+    Attributes
+    ----------
+    option, value : str
+        The option (``encoder_noise``) and the value taken (``wheel``).
+    why : str
+        How it was chosen (the thesis text, a tool's convention, or the numbers it was fitted to).
+    fitted_to : tuple of str
+        Ids, or id prefixes ending in ``.``, of the thesis numbers the value was chosen by
+        fitting (empty: not fitted). Every number computed under the value counts as fitted,
+        whichever computation it comes from.
+    """
+
+    option: str
+    value: str
+    why: str
+    fitted_to: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.option or not self.value or not self.why.strip():
+            raise ValueError(f"Choice {self.option!r}: option, value and why are required")
+        if isinstance(self.fitted_to, str):
+            raise TypeError(f"Choice {self.label!r}: fitted_to is a tuple of ids, not the string "
+                            f"{self.fitted_to!r}")
+
+    @property
+    def label(self) -> str:
+        """``option=value``, as variant names spell it."""
+        return f"{self.option}={self.value}"
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.fitted_to)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"option": self.option, "value": self.value, "why": self.why, "fitted_to": list(self.fitted_to)}
+
+
+@dataclass(frozen=True)
 class Computation:
     """One computation of a study and the variant all its numbers are scored under.
 
@@ -181,26 +228,68 @@ class Computation:
     name : str
         Short name (``lqg_loop``); entries refer to it.
     variant : str
-        The declared variant.
+        The declared variant (``option=value,...`` or one name).
     why : str
-        How it was chosen (the thesis text, a tool's convention, or the numbers it was fitted to).
-    fitted : tuple of str
-        Ids, or id prefixes ending in ``.``, of the thesis numbers the variant was chosen by
-        fitting; their reproductions are not independent.
+        Why this computation is done this way.
+    choices : tuple of Choice
+        The option values its numbers are computed under. A variant spelled ``option=value,...``
+        must name each of them; its other options go in ``inert``.
+    inert : tuple of str
+        Options named in the variant that do not act on this computation's numbers.
+    consumes : tuple of str
+        Names of the computations whose numbers this one is computed from: their fitted choices
+        are this one's too.
     """
 
     name: str
     variant: str
     why: str
-    fitted: tuple[str, ...] = ()
+    choices: tuple[Choice, ...] = ()
+    inert: tuple[str, ...] = ()
+    consumes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.name or not self.variant or not self.why.strip():
             raise ValueError(f"Computation {self.name!r}: name, variant and why are required")
+        named = dict(p.partition("=")[::2] for p in self.variant.split(",")) if "=" in self.variant else {}
+        options = [c.option for c in self.choices]
+        if len(set(options)) != len(options):
+            raise ValueError(f"Computation {self.name!r}: an option chosen twice in {options}")
+        for c in self.choices:
+            if named and named.get(c.option) != c.value:
+                raise ValueError(f"Computation {self.name!r}: its variant {self.variant!r} does not "
+                                 f"name its choice {c.label!r}")
+        if named and set(named) != set(options) | set(self.inert):
+            raise ValueError(f"Computation {self.name!r}: every option of its variant is either a "
+                             f"choice or inert; choices {options}, inert {list(self.inert)}, "
+                             f"variant options {list(named)}")
 
-    def fits(self, entry_id: str) -> bool:
-        """Whether the variant was chosen by fitting this number."""
-        return any(entry_id == f or (f.endswith(".") and entry_id.startswith(f)) for f in self.fitted)
+    def to_json(self, fitted: Iterable[Choice]) -> dict[str, Any]:
+        return {"name": self.name, "variant": self.variant, "why": self.why,
+                "choices": [c.to_json() for c in self.choices], "inert": list(self.inert),
+                "consumes": list(self.consumes), "fitted": [c.label for c in fitted]}
+
+
+def _matches_any(pattern: str, ids: Iterable[str]) -> bool:
+    """Whether an id, or an id prefix ending in ``.``, names one of ``ids``."""
+    return any(i == pattern or (pattern.endswith(".") and i.startswith(pattern)) for i in ids)
+
+
+# what a thesis entry takes from the thesis file: entry attribute -> file key, default
+_FROM_FILE = {"thesis": ("value", None), "printed": ("printed", None), "relation": ("relation", "="),
+              "not_reproducible": ("not_reproducible", "")}
+
+
+def _agrees_with_file(entry: Entry, targets: Mapping[str, Mapping[str, Any]]) -> None:
+    """A scored thesis number is the thesis file's: its id, value, printed text, relation."""
+    t = targets.get(entry.id)
+    if t is None:
+        raise ValueError(f"Report: thesis entry {entry.id!r} is not in the study's thesis file; a thesis "
+                         f"number lives there with its printed text (a claim of ours is a check)")
+    for attr, (key, default) in _FROM_FILE.items():
+        if getattr(entry, attr) != t.get(key, default):
+            raise ValueError(f"Report: thesis entry {entry.id!r}: {attr} {getattr(entry, attr)!r} is not "
+                             f"the thesis file's {t.get(key, default)!r}")
 
 
 # --------------------------------------------------------------------------- entries
@@ -217,8 +306,7 @@ class Entry:
     default : str
         The scored variant: the declared variant of ``computation``; a key of ``values``.
     thesis : float or None
-        The thesis' value (None for a qualitative claim, then ``verdict`` is required, and for
-        a check).
+        The thesis' value (None for a check, and for a number the thesis makes unreproducible).
     printed : str, optional
         The thesis' number as printed (required for ``=`` and ``~``): its last digit sets the
         printed precision.
@@ -235,10 +323,17 @@ class Entry:
         Unit, location in the thesis (or what the baseline is), free remark.
     group : str
         Table the entry is listed in (default: first id component).
-    verdict, reason : str, optional
-        A forced verdict (``not reproducible``, or a qualitative check) and its reason.
+    not_reproducible : str, optional
+        Why the thesis' number cannot be reproduced (its own numbers are inconsistent, or inputs
+        it does not give are needed): the verdict is then ``not reproducible``. A study takes it
+        from its thesis file.
     rtol, atol : float, optional
         Tolerances overriding the rule's.
+    verdict, reason : str
+        Filled by :meth:`finalize` from the rule (never given).
+    fitted_by : tuple of str
+        The fitted choices (``option=value``) this number was computed under, filled by
+        :meth:`Report.add` from its computation and the ones it consumes.
     """
 
     id: str
@@ -250,17 +345,17 @@ class Entry:
     where: str = ""
     note: str = ""
     group: str = ""
-    verdict: str | None = None
-    reason: str = ""
+    not_reproducible: str = ""
     rtol: float | None = None
     atol: float | None = None
     printed: str | None = None
     kind: str = "thesis"
     baseline: float | None = None
     computation: str = ""
-    fitted: bool = False
+    verdict: str | None = field(default=None, init=False)
+    reason: str = field(default="", init=False)
+    fitted_by: tuple[str, ...] = field(default=(), init=False)
     auto_note: str = field(default="", init=False)
-    _judged: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.values or self.default not in self.values:
@@ -279,20 +374,20 @@ class Entry:
     def _check_fields(self) -> None:
         if self.thesis is not None:
             raise ValueError(f"Entry {self.id!r}: a check compares with a baseline, not a thesis value")
-        if self.baseline is None and self.verdict is None:
-            raise ValueError(f"Entry {self.id!r}: a check needs a baseline (or a verdict)")
-        if self.verdict is not None and self.verdict not in (HOLDS, FAILS):
-            raise ValueError(f"Entry {self.id!r}: a check's verdict must be {HOLDS!r} or {FAILS!r}")
+        if self.baseline is None:
+            raise ValueError(f"Entry {self.id!r}: a check needs a baseline")
+        if self.not_reproducible:
+            raise ValueError(f"Entry {self.id!r}: a check holds or fails; 'not reproducible' is for "
+                             f"thesis numbers")
 
     def _thesis_fields(self) -> None:
         if self.baseline is not None:
             raise ValueError(f"Entry {self.id!r}: a baseline makes the entry a check (kind='check')")
-        if self.verdict is not None and self.verdict not in VERDICTS:
-            raise ValueError(f"Entry {self.id!r}: verdict must be one of {VERDICTS}")
-        if self.verdict is None and self.thesis is None:
-            raise ValueError(f"Entry {self.id!r}: a qualitative entry (thesis None) needs a verdict")
-        if self.verdict == NOT_REPRODUCIBLE and not self.reason:
-            raise ValueError(f"Entry {self.id!r}: 'not reproducible' needs a reason")
+        if self.not_reproducible:
+            return
+        if self.thesis is None:
+            raise ValueError(f"Entry {self.id!r}: a thesis entry needs the thesis' value (a claim "
+                             f"that states no number is a check)")
         if (self.thesis is not None and self.relation in ("=", "~") and self.printed is None
                 and self.atol is None):
             raise ValueError(f"Entry {self.id!r}: relation {self.relation!r} needs the printed text "
@@ -307,24 +402,28 @@ class Entry:
             return (HOLDS if v == REPRODUCED else FAILS), why
         return judge(self.thesis, value, self.relation, self.rtol, self.atol, self.printed)
 
-    def finalize(self) -> None:
-        """Fill the verdict of the scored variant (idempotent).
+    @property
+    def fitted(self) -> bool:
+        """Whether it was computed under a choice fitted to thesis numbers."""
+        return bool(self.fitted_by)
 
-        A forced verdict (set by the study) holds for every variant; otherwise the verdict
-        follows :func:`judge` on the declared variant's value.
-        """
-        if self.verdict is None:
-            v, why = self._judge(self.ours())
-            self.verdict, self.reason = v, "; ".join(x for x in (self.reason, why) if x)
-            self._judged = True
-        self.auto_note = self._others() if self._judged and len(self.values) > 1 else ""
+    def finalize(self) -> None:
+        """Fill the verdict of the scored variant (idempotent): ``not reproducible`` with the
+        thesis file's reason, otherwise :func:`judge` on the declared variant's value."""
+        if self.verdict is not None:
+            return
+        if self.not_reproducible:
+            self.verdict, self.reason = NOT_REPRODUCIBLE, self.not_reproducible
+            return
+        self.verdict, self.reason = self._judge(self.ours())
+        self.auto_note = self._others() if len(self.values) > 1 else ""
 
     @property
     def count(self) -> str:
         """The summary count this entry falls in (a check: ``holds``/``fails``)."""
         if self.kind == "check" or self.verdict != REPRODUCED:
             return self.verdict or ""
-        return FITTED if self.fitted else INDEPENDENT
+        return FITTED if self.fitted_by else INDEPENDENT
 
     @property
     def notes(self) -> str:
@@ -351,7 +450,8 @@ class Entry:
     def to_json(self) -> dict[str, Any]:
         return {"id": self.id, "kind": self.kind, "thesis": self.thesis, "printed": self.printed,
                 "baseline": self.baseline, "values": self.values, "default": self.default,
-                "computation": self.computation, "fitted": self.fitted, "verdict": self.verdict,
+                "computation": self.computation, "fitted": self.fitted,
+                "fitted_by": list(self.fitted_by), "verdict": self.verdict,
                 "count": self.count, "reason": self.reason,
                 "rel_diff": rel_diff(self.ours(), self.thesis if self.kind == "thesis" else self.baseline),
                 "relation": self.relation, "unit": self.unit, "where": self.where,
@@ -410,16 +510,49 @@ class Report:
     variants_doc: str = ""
     extra: dict[str, Any] = field(default_factory=dict)  # further top-level keys of report.json
     computations: dict[str, Computation] = field(default_factory=dict)
+    targets: Mapping[str, Mapping[str, Any]] | None = None  # the thesis file's entries by id
 
     def declare(self, *computations: Computation) -> None:
-        """Declare computations (each name once)."""
+        """Declare computations (each name once; a consumed computation first)."""
         for c in computations:
             if c.name in self.computations and self.computations[c.name] != c:
                 raise ValueError(f"Report: computation {c.name!r} declared twice, differently")
+            missing = [n for n in c.consumes if n not in self.computations]
+            if missing:
+                raise ValueError(f"Report: computation {c.name!r} consumes {missing}, not declared "
+                                 f"before it; declared: {sorted(self.computations)}")
+            for choice in c.choices:
+                self._declared_choice(choice)
             self.computations[c.name] = c
 
+    def _declared_choice(self, choice: Choice) -> None:
+        """One declaration per option value; its fitted ids must be thesis numbers."""
+        for other in self.computations.values():
+            for o in other.choices:
+                if o.label == choice.label and o != choice:
+                    raise ValueError(f"Report: choice {choice.label!r} declared twice, differently "
+                                     f"(computation {other.name!r})")
+        if self.targets is not None:
+            for f in choice.fitted_to:
+                if not _matches_any(f, self.targets):
+                    raise ValueError(f"Report: choice {choice.label!r} is fitted to {f!r}, which names "
+                                     f"no number of the thesis file")
+
+    def fitted_choices(self, name: str) -> tuple[Choice, ...]:
+        """The fitted choices a computation's numbers are computed under: its own and those of
+        every computation it consumes, transitively (declaration order, each once)."""
+        comp = self.computations[name]
+        out: dict[str, Choice] = {}
+        for n in comp.consumes:
+            out.update((c.label, c) for c in self.fitted_choices(n))
+        out.update((c.label, c) for c in comp.choices if c.fitted)
+        return tuple(out.values())
+
     def add(self, entry: Entry) -> Entry:
-        """Add one entry (ids unique; several variants need a declared computation)."""
+        """Add one entry (ids unique; several variants need a declared computation; a thesis
+        number of a study with a thesis file is the file's)."""
+        if entry.kind == "thesis" and self.targets is not None:
+            _agrees_with_file(entry, self.targets)
         if any(e.id == entry.id for e in self.entries):
             raise ValueError(f"Report: duplicate entry id {entry.id!r}")
         if entry.computation:
@@ -430,12 +563,22 @@ class Report:
             if entry.default != comp.variant:
                 raise ValueError(f"Report: entry {entry.id!r} scores {entry.default!r}, but its "
                                  f"computation {comp.name!r} declares {comp.variant!r}")
-            entry.fitted = comp.fits(entry.id)
-        elif len(entry.values) > 1:
-            raise ValueError(f"Report: entry {entry.id!r} has variants {sorted(entry.values)} but no "
-                             f"declared computation to choose among them")
+            entry.fitted_by = tuple(c.label for c in self.fitted_choices(comp.name))
+        else:
+            if len(entry.values) > 1:
+                raise ValueError(f"Report: entry {entry.id!r} has variants {sorted(entry.values)} but "
+                                 f"no declared computation to choose among them")
+            named = [c.label for comp in self.computations.values() for c in comp.choices
+                     if c.label in entry.default.split(",")]
+            if named:
+                raise ValueError(f"Report: entry {entry.id!r} is computed under the declared choices "
+                                 f"{named} (its variant {entry.default!r}) but names no computation")
         self.entries.append(entry)
         return entry
+
+    def _choices(self) -> list[Choice]:
+        """Every declared choice once, in declaration order."""
+        return list({c.label: c for comp in self.computations.values() for c in comp.choices}.values())
 
     def add_figure(self, name: str, fig: Figure, caption: str) -> None:
         """Add a figure, saved as ``<name>.png``."""
@@ -467,8 +610,7 @@ class Report:
     def to_json(self) -> dict[str, Any]:
         return {"model": self.model, "title": self.title, "verdict_rule": VERDICT_RULE,
                 "counts": self.counts(), "check_counts": self.check_counts(),
-                "computations": [{"name": c.name, "variant": c.variant, "why": c.why,
-                                  "fitted": list(c.fitted)} for c in self.computations.values()],
+                "computations": [c.to_json(self.fitted_choices(c.name)) for c in self.computations.values()],
                 "entries": [e.to_json() for e in self.entries],
                 "figures": [{"file": f"{f.name}.png", "caption": f.caption} for f in self.figures],
                 "sections": [{"title": t, "markdown": m} for t, m in self.sections],
@@ -488,10 +630,18 @@ class Report:
         lines = [f"# {self.title}", "", self.headline(), "", f"**Verdict rules.** {VERDICT_RULE}", ""]
         if self.computations:
             lines += ["## Computations and their declared variants", "",
-                      "| computation | scored variant | how it was chosen | fitted to |", "|---|---|---|---|"]
+                      "| computation | scored variant | why | computed from | fitted choices (its numbers "
+                      "count as fitted) |", "|---|---|---|---|---|"]
             for c in self.computations.values():
+                fitted = "; ".join(f"`{f.label}` (fitted to {', '.join(f'`{i}`' for i in f.fitted_to)})"
+                                   for f in self.fitted_choices(c.name))
                 lines.append(f"| {c.name} | `{c.variant}` | {c.why} | "
-                             f"{', '.join(f'`{f}`' for f in c.fitted) or '-'} |")
+                             f"{', '.join(c.consumes) or '-'} | {fitted or '-'} |")
+            if self._choices():
+                lines += ["", "| option value | how it was chosen | fitted to |", "|---|---|---|"]
+            for choice in self._choices():
+                lines.append(f"| `{choice.label}` | {choice.why} | "
+                             f"{', '.join(f'`{i}`' for i in choice.fitted_to) or '-'} |")
             lines.append("")
         if self.variants_doc:
             lines += ["## Variants", "", self.variants_doc, ""]
@@ -546,6 +696,22 @@ class Report:
         return {"report.json": out / "report.json", "report.md": out / "report.md"}
 
 
+def thesis_entry(targets: Mapping[str, Mapping[str, Any]], key: str, values: dict, default: str,
+                 **kw: Any) -> Entry:
+    """A thesis entry whose value, printed text, relation and not-reproducible reason are the
+    thesis file's (never given here); unit and location from the file unless given."""
+    if key not in targets:
+        raise ValueError(f"thesis_entry: {key!r} is not in the thesis file")
+    given = sorted(set(kw) & set(_FROM_FILE))
+    if given:
+        raise ValueError(f"thesis_entry({key!r}): {given} come from the thesis file")
+    t = targets[key]
+    kw.update({attr: t.get(k, d) for attr, (k, d) in _FROM_FILE.items()})
+    kw.setdefault("unit", t.get("unit", ""))
+    kw.setdefault("where", t.get("where", ""))
+    return Entry(id=key, values=values, default=default, **kw)
+
+
 # --------------------------------------------------------------------------- shared builder
 class ReportBuilder:
     """What every study's report builder shares: entries from the thesis file, checks,
@@ -561,21 +727,16 @@ class ReportBuilder:
 
     def __init__(self, report: Report, thesis: Mapping[str, dict[str, Any]]) -> None:
         self.rep, self.thesis = report, thesis
+        report.targets = thesis
 
     def entry(self, key: str, values: dict, default: str | None = None, *,
               computation: str = "", **kw: Any) -> Entry:
-        """Add a thesis entry; value, printed text, relation, unit and location from the thesis
-        file unless given; the scored variant is the computation's declared one."""
-        t = self.thesis.get(key, {})
-        kw.setdefault("thesis", t.get("value"))
-        kw.setdefault("printed", t.get("printed"))
-        kw.setdefault("relation", t.get("relation", "="))
-        kw.setdefault("unit", t.get("unit", ""))
-        kw.setdefault("where", t.get("where", ""))
+        """Add a thesis entry (:func:`thesis_entry`); the scored variant is the computation's
+        declared one."""
         if default is None:
             default = (self.rep.computations[computation].variant if computation in self.rep.computations
                        else next(iter(values)))
-        return self.rep.add(Entry(id=key, values=values, default=default, computation=computation, **kw))
+        return self.rep.add(thesis_entry(self.thesis, key, values, default, computation=computation, **kw))
 
     def check(self, key: str, values: dict, baseline: float, relation: str, where: str,
               default: str | None = None, *, computation: str = "", **kw: Any) -> Entry:
@@ -654,8 +815,15 @@ def _md_table(members: list[Entry]) -> str:
             thesis += f" (printed {e.printed})"
         rows.append("| " + " | ".join([
             f"`{e.id}`", thesis + _unit(e), _fmt(e.ours()), _pct(rel_diff(e.ours(), e.thesis)),
-            e.count, _others_cell(e), why.replace("|", "/")]) + " |")
+            _count_cell(e), _others_cell(e), why.replace("|", "/")]) + " |")
     return "\n".join(rows)
+
+
+def _count_cell(e: Entry) -> str:
+    """The count, naming the fitted choices a fitted reproduction was computed under."""
+    if e.count == FITTED:
+        return f"{FITTED[:-1]}: {', '.join(f'`{c}`' for c in e.fitted_by)})"
+    return e.count
 
 
 def _md_checks(checks: list[Entry]) -> str:

@@ -227,7 +227,7 @@ def test_table2_1_global_weights(leonard: dict, printed: dict) -> None:
 def test_table2_1_overall(leonard: dict, printed: dict) -> None:
     d = leonard["ahp"]
     lw = ahp.leaf_weights(ahp.Node.from_dict(d["hierarchy"]))
-    res = ahp.synthesize(lw, d["ratings"], mode=d["synthesis"])
+    res = ahp.synthesize(lw, d["ratings"], mode=d["synthesis"]["value"])
     for alt in d["alternatives"]:
         assert res.goodness[alt] == pytest.approx(printed[f"ahp.goodness.{alt}"], abs=5e-4)
         assert res.overall[alt] == pytest.approx(printed[f"ahp.{alt}"], abs=5e-4)

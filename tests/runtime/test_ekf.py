@@ -433,8 +433,9 @@ def test_nees_and_chi2_helpers():
 def test_homer_ekf_study_quick(tmp_path):
     res = H.run(tmp_path, quick=True)
     by_id = {e.id: e for e in res["entries"]}
-    for g in ("Kp5_Kd4_5", "Kp10_Kd10"):
-        assert by_id[f"ekf_latency.{g}.ekf_better"].verdict == "reproduced"
-        assert by_id[f"ekf_latency.{g}.ekf.position"].ours() < 0.01
+    for g, ok in (("Kp5_Kd4_5", "reproduced"), ("Kp10_Kd10", "holds")):   # no claim for Kp10: a check
+        by_id[f"homer.ekf_latency.{g}.ekf_better"].finalize()
+        assert by_id[f"homer.ekf_latency.{g}.ekf_better"].verdict == ok
+        assert by_id[f"homer.ekf_latency.{g}.position"].ours() < 0.01
     assert all((tmp_path / f"{f['name']}.png").exists() for f in res["figures"])
     assert 7.0 < res["meta"]["nees"]["mean"] < 11.0

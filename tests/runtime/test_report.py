@@ -9,6 +9,7 @@ import pytest
 
 from runtime.report import (
     NOT_REPRODUCIBLE,
+    Choice,
     Computation,
     Entry,
     Report,
@@ -89,12 +90,12 @@ def test_judge_bounds_and_missing_values():
 def test_entry_validation():
     with pytest.raises(ValueError, match="default variant"):
         Entry("a.b", {"v": 1.0}, default="w", thesis=1.0, printed="1")
-    with pytest.raises(ValueError, match="needs a verdict"):
+    with pytest.raises(ValueError, match="needs the thesis' value"):
         Entry("a.b", {"v": 1.0}, default="v")
-    with pytest.raises(ValueError, match="needs a reason"):
-        Entry("a.b", {"v": 1.0}, default="v", thesis=1.0, printed="1", verdict=NOT_REPRODUCIBLE)
-    with pytest.raises(ValueError, match="verdict must be"):
-        Entry("a.b", {"v": 1.0}, default="v", thesis=1.0, printed="1", verdict="maybe")
+    with pytest.raises(TypeError, match="verdict"):   # no verdict is set by hand
+        Entry("a.b", {"v": 1.0}, default="v", thesis=1.0, printed="1", verdict=NOT_REPRODUCIBLE)  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="holds or fails"):
+        Entry("a.b", {"v": 1.0}, default="v", kind="check", baseline=1.0, not_reproducible="why")
     with pytest.raises(ValueError, match="printed text"):
         Entry("a.b", {"v": 1.0}, default="v", thesis=1.0)
     with pytest.raises(ValueError, match="not a thesis value"):
@@ -110,23 +111,49 @@ def test_entry_validation():
 def test_computation_validation():
     with pytest.raises(ValueError, match="required"):
         Computation("loop", "a", " ")
-    c = Computation("loop", "a", "the text says so", fitted=("t.", "u.one"))
-    assert c.fits("t.one") and c.fits("u.one") and not c.fits("u.one_more") and not c.fits("tt.x")
+    with pytest.raises(ValueError, match="required"):
+        Choice("o", "a", "")
+    with pytest.raises(TypeError, match="tuple of ids"):
+        Choice("o", "a", "fitted", fitted_to="u.")  # type: ignore[arg-type]
+    o_a, p_b = Choice("o", "a", "the text"), Choice("p", "b", "fitted", fitted_to=("u.",))
+    assert Computation("loop", "o=a,p=b", "why", choices=(o_a, p_b)).choices == (o_a, p_b)
+    with pytest.raises(ValueError, match="does not name its choice 'p=b'"):
+        Computation("loop", "o=a,p=c", "why", choices=(o_a, p_b))
+    with pytest.raises(ValueError, match="either a choice or inert"):   # p acts or not: say which
+        Computation("loop", "o=a,p=b", "why", choices=(o_a,))
+    assert Computation("loop", "o=a,p=b", "why", choices=(o_a,), inert=("p",)).inert == ("p",)
+
+
+def test_fitted_choices_propagate_to_consumers():
+    o_a, p_b = Choice("o", "a", "the text"), Choice("p", "b", "fitted to u", fitted_to=("u.",))
+    rep = Report("toy", "Toy")
+    with pytest.raises(ValueError, match="consumes"):
+        rep.declare(Computation("late", "x", "why", consumes=("filter",)))
+    rep.declare(Computation("filter", "o=a,p=b", "why", choices=(o_a, p_b)),
+                Computation("loop", "o=a,p=b", "why", choices=(o_a,), inert=("p",)),
+                Computation("late", "x", "why", consumes=("filter",)))
+    assert rep.fitted_choices("filter") == rep.fitted_choices("late") == (p_b,)
+    assert rep.fitted_choices("loop") == ()
+    with pytest.raises(ValueError, match="declared twice, differently"):
+        rep.declare(Computation("other", "p=b", "why", choices=(Choice("p", "b", "another why"),)))
+    with pytest.raises(ValueError, match="names no computation"):   # computed under p=b, silently
+        rep.add(Entry("t.x", {"o=a,p=b": 1.0}, default="o=a,p=b", thesis=1.0, printed="1"))
 
 
 def _report() -> Report:
     rep = Report("toy", "Toy")
-    rep.declare(Computation("loop", "a", "the text names it", fitted=("u.",)))
+    rep.declare(Computation("loop", "a", "the text names it",
+                            choices=(Choice("drive", "a", "fitted to table u", fitted_to=("u.",)),)))
     # computation 'loop': every number scored under 'a', though 'b' would reproduce more
     rep.add(Entry("t.one", {"a": 1.00, "b": 1.01}, default="a", thesis=1.0, printed="1.00", computation="loop"))
     rep.add(Entry("t.two", {"a": 1.50, "b": 2.02}, default="a", thesis=2.0, printed="2.00", unit="m",
                   computation="loop"))
     rep.add(Entry("t.bound", {"a": 0.2, "b": 0.05}, default="a", thesis=0.1, relation="<", computation="loop"))
     rep.add(Entry("t.bad", {"a": 9.0, "b": 9.0}, default="a", thesis=1.0, printed="1", computation="loop",
-                  verdict=NOT_REPRODUCIBLE, reason="the printed cells are inconsistent"))
-    # the variant was fitted to table 'u': its reproduction is not independent
+                  not_reproducible="the printed cells are inconsistent"))
+    # the variant was fitted to table 'u': every reproduction under it is not independent
     rep.add(Entry("u.one", {"a": 1.0, "b": 1.0}, default="a", thesis=1.0, printed="1", computation="loop"))
-    rep.add(Entry("q.claim", {"a": 0.1}, default="a", verdict="reproduced", reason="in the back"))
+    rep.add(Entry("q.claim", {"a": 0.1}, default="a", thesis=0.2709, relation="<"))
     rep.add(Entry("c.base", {"a": 0.9}, default="a", kind="check", baseline=1.0, relation="<=",
                   where="our baseline"))
     rep.add(Entry("c.bound", {"a": 25.0}, default="a", kind="check", baseline=24.0, relation="<=",
@@ -142,9 +169,9 @@ def test_declared_variant_scores_every_number_and_the_four_counts():
     assert by["t.two"].notes.startswith("1 of 1 other variants would pass it")
     assert by["t.bad"].verdict == NOT_REPRODUCIBLE
     assert by["u.one"].fitted and by["u.one"].count == "reproduced (fitted)"
-    assert by["t.one"].count == "reproduced (independent)"
-    assert by["q.claim"].verdict == "reproduced" and by["q.claim"].reason == "in the back"
-    assert rep.counts() == {"reproduced (independent)": 2, "reproduced (fitted)": 1, "differs": 2,
+    assert by["t.one"].count == "reproduced (fitted)" and by["t.one"].fitted_by == ("drive=a",)
+    assert by["q.claim"].count == "reproduced (independent)" and not by["q.claim"].fitted
+    assert rep.counts() == {"reproduced (independent)": 1, "reproduced (fitted)": 2, "differs": 2,
                             "not reproducible": 1}
     assert rep.check_counts() == {"holds": 1, "fails": 1}
     before = [(e.verdict, e.reason, e.notes) for e in rep.entries]
@@ -178,12 +205,23 @@ def test_builder_takes_thesis_fields_and_the_declared_variant():
     rep = Report("toy", "Toy")
     rep.declare(Computation("f", "b", "why"))
     b = ReportBuilder(rep, {"t.y": {"value": 0.2, "printed": "0.200", "relation": "=", "unit": "m",
-                                    "where": "Table 1"}})
+                                    "where": "Table 1"},
+                            "t.z": {"value": 3.0, "relation": ">", "not_reproducible": "inputs missing"}})
     e = b.entry("t.y", {"a": 0.21, "b": 0.2004}, computation="f")
     assert (e.default, e.printed, e.unit, e.where) == ("b", "0.200", "m", "Table 1")
+    with pytest.raises(ValueError, match="come from the thesis file"):
+        b.entry("t.z", {"b": 1.0}, computation="f", thesis=1.0)
+    with pytest.raises(ValueError, match="not in the thesis file"):
+        b.entry("t.w", {"b": 1.0}, computation="f")
+    with pytest.raises(ValueError, match="not in the study's thesis file"):   # a target written in code
+        rep.add(Entry("t.v", {"b": 1.0}, default="b", thesis=1.0, printed="1", computation="f"))
+    with pytest.raises(ValueError, match="is not the thesis file's"):
+        rep.add(Entry("t.y", {"b": 1.0}, default="b", thesis=0.2, printed="0.2", computation="f"))
+    z = b.entry("t.z", {"b": 1.0}, computation="f")
     c = b.check("t.c", {"b": 3.0, "a": 1.0}, 2.0, "<", "our baseline", computation="f")
     rep.finalize()
     assert e.verdict == "reproduced" and c.verdict == "fails" and c.kind == "check"
+    assert (z.verdict, z.reason) == (NOT_REPRODUCIBLE, "inputs missing")
     with pytest.raises(ValueError, match="only must be one of"):
         b.run_parts(("a", "b"), only="c")
 
@@ -209,7 +247,9 @@ def test_write_produces_markdown_json_and_png(tmp_path):
     doc = json.loads((tmp_path / "out" / "report.json").read_text())
     assert doc["model"] == "toy" and doc["counts"]["not reproducible"] == 1
     assert doc["check_counts"] == {"holds": 1, "fails": 1}
-    assert doc["computations"] == [{"name": "loop", "variant": "a", "why": "the text names it", "fitted": ["u."]}]
+    assert doc["computations"] == [{"name": "loop", "variant": "a", "why": "the text names it", "choices": [
+        {"option": "drive", "value": "a", "why": "fitted to table u", "fitted_to": ["u."]}], "inert": [],
+        "consumes": [], "fitted": ["drive=a"]}]
     e = {x["id"]: x for x in doc["entries"]}["t.two"]
     assert set(e) >= {"id", "kind", "thesis", "printed", "values", "default", "computation", "fitted",
                       "verdict", "count", "rel_diff"}
@@ -218,11 +258,12 @@ def test_write_produces_markdown_json_and_png(tmp_path):
     assert doc["meta"]["grid"] == [0, 1, 2]
     md = (tmp_path / "out" / "report.md").read_text()
     head = md.split("\n## ")[0]
-    assert "Verdict rules" in head and "2 reproduced (independent), 1 reproduced (fitted), 2 differs" in head
+    assert "Verdict rules" in head and "1 reproduced (independent), 2 reproduced (fitted), 2 differs" in head
     assert "2 checks: 1 hold, 1 fail" in head
     assert "| `t.two` | 2 m | 1.5 | -25.0% | differs | `b` 2.02 |" in md
     assert "## Checks (not reproductions)" in md and "| bound or baseline |" in md and "| `c.bound` | <= 24 | 25 | fails | by construction |" in md
-    assert "| loop | `a` | the text names it | `u.` |" in md
+    assert "| loop | `a` | the text names it | - | `drive=a` (fitted to `u.`) |" in md
+    assert "| `t.one` | 1 | 1 | +0.0% | reproduced (fitted: `drive=a`) |" in md
     assert "![fig_a](fig_a.png)" in md and "## Notes" in md
     text = rep.summary()
     assert "t.bad" in text and "not reproducible" in text.splitlines()[-1]

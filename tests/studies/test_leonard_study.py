@@ -334,8 +334,11 @@ def test_structure_part_verdicts(tmp_path):
     assert by["singularity.L_S"].ours() == pytest.approx(0.8297, abs=1e-4)
     assert by["singularity.L_S"].verdict == "reproduced"
     loss = by["observability_loss.motor_gps.forward"]
-    assert loss.verdict == "differs" and loss.ours() == pytest.approx(0.4321, abs=1e-4)
-    assert loss.values[Variant(ke="si").name] == pytest.approx(0.6933, abs=1e-4)
+    # the claim 'fully observable': no rank drop with the antenna on the body; one at S = 0.4321 m
+    assert loss.verdict == "differs" and loss.ours() == 1 and "`ke=printed`: 0.4321" in loss.note
+    assert loss.values[Variant(ke="si").name] == 1 and "`ke=si`: 0.6933" in loss.note
+    back = by["observability_loss.motor_gps.backward"]   # the drop lies behind the body
+    assert back.verdict == "reproduced" and back.ours() == 0 and "`ke=printed`: -0.6407" in back.note
     assert by["poles.motors.alpha_prime.backward"].values[Variant(ke="si").name] > 0
     assert by["poles.motors.alpha_prime.backward_C21_H_400"].verdict == "not reproducible"
     assert (tmp_path / "fig4_11.png").exists() and (tmp_path / "fig4_18.png").exists()
@@ -362,8 +365,11 @@ def test_quick_report_end_to_end(tmp_path):
             assert e["reason"]
     assert ids["table4_2.ts0_2.xdot.max"]["verdict"] == "not reproducible"    # erratum L6
     # the filter's encoder reading was chosen by fitting Table 4.1: its reproductions are not independent
+    # and so are those of the loop that reuses that reading (Table 4.2) and of the AHP's overall scores
     assert ids["table4_1.encoders.phi.max"]["count"] == "reproduced (fitted)"
-    assert ids["table4_2.ts0_2.x.max"]["fitted"] is False
+    assert ids["table4_2.ts0_2.phi.max"]["count"] == "reproduced (fitted)"
+    assert ids["table4_2.ts0_2.x.max"]["fitted_by"] == ["encoder_noise=wheel"]
+    assert ids["ahp.car_like"]["fitted_by"] == ["synthesis=raw"]
     assert ids["optimal_S.forward"]["count"] == "reproduced (independent)"
     # Fig. 4.25 is scored on the LQG loop's declared variant (the predictor), as an error about zero
     fig = ids["fig4_25.ts0_2.x"]

@@ -56,13 +56,15 @@ def test_structure(doc: dict) -> None:
     ids = [e["id"] for e in entries]
     assert len(ids) == len(set(ids)), "duplicate ids"
     for e in entries:
-        assert set(e) <= {"id", "value", "printed", "unit", "where", "text", "note", "kind", "relation"}, e
+        assert set(e) <= {"id", "value", "printed", "unit", "where", "text", "note", "kind", "relation",
+                          "not_reproducible"}, e
         assert ID_RE.match(e["id"]), e["id"]
         v = e["value"]
         assert v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
                              and math.isfinite(v)), e
         if v is None:
-            assert e.get("note"), f"{e['id']}: null value needs a note"
+            assert e.get("note") and e.get("not_reproducible"), f"{e['id']}: a null value is not reproducible"
+        assert isinstance(e.get("not_reproducible", "x"), str) and e.get("not_reproducible", "x").strip(), e["id"]
         assert isinstance(e["unit"], str) and e["unit"].strip(), e["id"]
         assert e["text"].strip() and LINE_RE.search(e["where"]), e["id"]
         assert e["kind"] in KINDS and e["relation"] in RELATIONS, e["id"]
@@ -110,7 +112,11 @@ def test_ahp_inputs_present() -> None:
     for alt in d["alternatives"]:
         assert set(d["ratings"][alt]) == leaves
         assert all(1 <= r <= 9 for r in d["ratings"][alt].values())
-    assert d["synthesis"] in {"raw", "distributive", "ideal"}
+    assert d["synthesis"]["value"] in {"raw", "distributive", "ideal"}
+    # the synthesis was chosen by fitting Table 2.1: it names the thesis numbers it fits
+    ids = {e["id"] for e in load("leonard")["entries"]}
+    for f in d["synthesis"]["fitted_to"]:
+        assert f in ids or (f.endswith(".") and any(i.startswith(f) for i in ids)), f
 
 
 # --------------------------------------------------------------------------- Leonard spot values
@@ -121,7 +127,7 @@ def test_leonard_spot_values(leo: dict) -> None:
     assert leo["table4_1.encoders.phi.max"] == 0.0206
     assert leo["table4_2.ts0_2.x.max"] == 0.0822 and leo["table4_2.ts0_5.x.max"] == 0.4572
     assert leo["optimal_S.forward"] == 0.4
-    assert leo["optimal_S.backward"] is None
+    assert leo["optimal_S.backward"] == pytest.approx(leo["table3_4.L"] / 3, abs=5e-5)   # 'in the back' (the back third)
     assert leo["lqr.Q1.x"] == 400 and leo["lqr.Q2.u_L"] == 0.0017
 
 

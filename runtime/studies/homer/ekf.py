@@ -57,10 +57,10 @@ from runtime.casadi_tools import BufferedFunction, make_function
 from runtime.closed_loop import ClosedLoopRun
 from runtime.model import GeneratedModel, load
 from runtime.plant import reduced_state_dynamics, rk4
-from runtime.report import DIFFERS, REPRODUCED, Computation, Entry, new_figure
+from runtime.report import Computation, Entry, load_thesis, new_figure, thesis_entry
 from runtime.trajectories import circle
 
-from .setup import LIMITS, table2_sigma, table3_gains, thesis_printed
+from .setup import LIMITS, THESIS_FILE, table2_sigma, table3_gains
 
 __all__ = ["Sensing", "Gains", "ModelPieces", "model_pieces", "build_filter", "closed_loop", "run"]
 
@@ -70,7 +70,6 @@ VICON_EVERY = GRID // 120
 IGPS_EVERY = GRID // 40
 TABLE_II = table2_sigma()[:3]       # x, y, psi std
 TABLE_II_RATE = table2_sigma()[3:]  # their rates
-TABLE_II_RATE_PRINTED = tuple(thesis_printed(f"table2.{k}_rate") for k in ("xy", "xy", "psi"))
 ACCEL_PSD = np.array([1e-6, 1e-6, 4e-6])  # (m/s^2)^2/Hz, (rad/s^2)^2/Hz
 DIVERGED = 0.5        # m or rad: a tracking error this large ends a run as diverged
 SETTLE = 2.0          # s simulated after the reference has come to rest
@@ -436,9 +435,9 @@ COMPUTATIONS = (
 
 def _entries(summ: dict, zj: dict) -> list[Entry]:
     """The latency loop's errors (one entry per gain set and error, the feedbacks as variants), the
-    EKF-is-better claim and the zero-jerk filter's rate stds."""
+    EKF-is-better claim and the zero-jerk filter's rate stds; thesis numbers from the thesis file."""
+    targets = load_thesis(THESIS_FILE)
     out = []
-    where = "Sec. IV.B targets (1 cm, 0.01 rad) under 0.24 s latency with the latency gains (Fig. 6 text)"
     for g in (LATENCY_GAINS, ZERO_LATENCY_GAINS):
         for what, key, unit in (("position", "pos", "m"), ("orientation", "psi", "rad")):
             vals = {f: summ[(f, g)][f"{key}_mean"] for f in ("ekf",) + tuple(x for x in LATE if x != "ekf")}
@@ -446,34 +445,23 @@ def _entries(summ: dict, zj: dict) -> list[Entry]:
             note = (f"K_P={g.Kp:g}, K_D={g.Kd:g}; mean over {s['runs']} run(s) of the per-run maximum (std "
                     f"{s[f'{key}_std']:.2g}); {s['diverged']} EKF run(s) stopped as diverged (error > {DIVERGED}); "
                     + "; ".join(f"`{f}`: {LABELS[f]}" for f in LATE))
-            kw: dict[str, Any] = dict(thesis=0.01, printed="0.01", relation="<", where=where)
+            ident = f"homer.ekf_latency.{g.label}.{what}"
             if g is ZERO_LATENCY_GAINS:  # the thesis retuned the gains for latency: no claim for these
-                kw = dict(kind="check", baseline=0.01, relation="<",
-                          where="the 1 cm / 0.01 rad target with the zero-latency gains under 0.24 s latency "
-                                "(the thesis retuned the gains for latency and claims nothing for these)")
-            out.append(Entry(id=f"ekf_latency.{g.label}.{what}", values=vals, default="ekf",
-                             computation="onboard_feedback", unit=unit, note=note, **kw))
+                out.append(Entry(id=ident, values=vals, default="ekf", computation="onboard_feedback", unit=unit,
+                                 note=note, group="ekf_latency", kind="check", baseline=0.01, relation="<",
+                                 where="the 1 cm / 0.01 rad target with the zero-latency gains under 0.24 s "
+                                       "latency (the thesis retuned the gains for latency and claims nothing "
+                                       "for these)"))
+            else:
+                out.append(thesis_entry(targets, ident, vals, "ekf", computation="onboard_feedback", note=note,
+                                        group="ekf_latency"))
     for g in (LATENCY_GAINS, ZERO_LATENCY_GAINS):
-        ekf = summ[("ekf", g)]
-        raws = [summ[(f, g)] for f in ("late_state", "late_zero_jerk")]  # realizable ones
-        better = ekf["diverged"] == 0 and all(
-            ekf["pos_mean"] < r["pos_mean"] and ekf["psi_mean"] < r["psi_mean"] for r in raws)
-        out.append(Entry(
-            id=f"ekf_latency.{g.label}.ekf_better", values={"ours": ekf["pos_mean"] / min(r["pos_mean"] for r in raws)},
-            default="ours", verdict=REPRODUCED if better else DIFFERS, unit="1",
-            where="Ch. V: the onboard EKF gives 'a better estimate of what its position and velocity will be "
-                  "when the control is applied'",
-            reason=(f"max position error: EKF {1e3 * ekf['pos_mean']:.3g} mm, late state "
-                    f"{1e3 * raws[0]['pos_mean']:.3g} mm, late zero-jerk {1e3 * raws[1]['pos_mean']:.3g} mm; heading "
-                    f"{1e3 * ekf['psi_mean']:.3g} / {1e3 * raws[0]['psi_mean']:.3g} / "
-                    f"{1e3 * raws[1]['psi_mean']:.3g} mrad"),
-            note="value: EKF mean max position error / the better raw-late one"))
-    for axis, unit in (("xy", "m/s"), ("psi", "rad/s")):
+        out.append(_ekf_better(targets, summ, g))
+    for axis in ("xy", "psi"):
         z = zj[axis]
-        out.append(Entry(
-            id=f"zero_jerk.table2.{axis}_rate", values={k: z[k]["rate_std"] for k in ("pos_matched", "loop_tuned")},
-            default="pos_matched", computation="zero_jerk", thesis=float(TABLE_II_RATE[0 if axis == "xy" else 2]),
-            printed=TABLE_II_RATE_PRINTED[0 if axis == "xy" else 2], relation="=", unit=unit,
+        out.append(thesis_entry(
+            targets, f"homer.table2.{axis}_rate", {k: z[k]["rate_std"] for k in ("pos_matched", "loop_tuned")},
+            "pos_matched", computation="zero_jerk", group="zero_jerk",
             where="Table II with Sec. IV.A.2 (noise after the framework's zero-jerk Kalman filter)",
             note=(f"steady-state rate std of a zero-jerk filter on 120 Hz VICON (std "
                   f"{'1 mm' if axis == 'xy' else '2 mrad'}, assumed); pos_matched: tuned to Table II's position "
@@ -481,6 +469,28 @@ def _entries(summ: dict, zj: dict) -> list[Entry]:
                   f"rate std instead gives position std {z['rate_matched']['pos_std']:.3g} and "
                   f"{z['rate_matched']['lag_deg']:.0f} deg lag")))
     return out
+
+
+def _ekf_better(targets: Mapping[str, Any], summ: dict, g: Gains) -> Entry:
+    """EKF against the better realizable raw late feedback: the larger of the position and heading
+    ratios of their mean maximum errors (no value when an EKF run diverged). A thesis number for the
+    latency gains; for the zero-latency gains, which the thesis claims nothing for, a check."""
+    ekf = summ[("ekf", g)]
+    raws = [summ[(f, g)] for f in ("late_state", "late_zero_jerk")]  # realizable ones
+    ratio = max(ekf[k] / min(r[k] for r in raws) for k in ("pos_mean", "psi_mean"))
+    kw: dict[str, Any] = dict(
+        values={"ours": ratio if ekf["diverged"] == 0 else None}, group="ekf_latency",
+        note=(f"value: the larger of EKF / better raw-late over the mean maximum errors; position EKF "
+              f"{1e3 * ekf['pos_mean']:.3g} mm, late state {1e3 * raws[0]['pos_mean']:.3g} mm, late zero-jerk "
+              f"{1e3 * raws[1]['pos_mean']:.3g} mm; heading {1e3 * ekf['psi_mean']:.3g} / "
+              f"{1e3 * raws[0]['psi_mean']:.3g} / {1e3 * raws[1]['psi_mean']:.3g} mrad; "
+              f"{ekf['diverged']} EKF run(s) diverged"))
+    ident = f"homer.ekf_latency.{g.label}.ekf_better"
+    if g is ZERO_LATENCY_GAINS:
+        return Entry(id=ident, default="ours", kind="check", baseline=1.0, relation="<", unit="1",
+                     where="EKF against raw late feedback with the zero-latency gains (the thesis claims "
+                           "nothing for these gains)", **kw)
+    return thesis_entry(targets, ident, default="ours", **kw)
 
 
 def _figures(out_dir: Path, runs: dict, nees_run: ClosedLoopRun) -> list[dict[str, Any]]:

@@ -38,13 +38,6 @@ def thesis_value(key: str) -> float:
     return float(load_thesis(THESIS_FILE)[f"homer.{key}"]["value"])
 
 
-def thesis_printed(key: str) -> str:
-    """A thesis number as printed, by id (without the ``homer.`` prefix)."""
-    from runtime.report import load_thesis
-
-    return load_thesis(THESIS_FILE)[f"homer.{key}"]["printed"]
-
-
 def table2_sigma() -> np.ndarray:
     """Table II noise stds of [x, y, psi, x_d, y_d, psi_d]."""
     xy, psi, xy_d, psi_d = (thesis_value(f"table2.{k}") for k in ("xy", "psi", "xy_rate", "psi_rate"))

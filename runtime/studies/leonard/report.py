@@ -7,14 +7,13 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import scipy.optimize
 
 from runtime import ahp
 from runtime.parallel import Parallel
-from runtime.report import Computation, ReportBuilder, load_thesis
+from runtime.report import Choice, Computation, ReportBuilder, load_thesis
 from runtime.studies import OptionError
 
 from .monte_carlo import (
@@ -25,8 +24,10 @@ from .navigation import (
 )
 from .setup import (
     BODY,
+    CHOICES,
     DEFAULT,
     IX,
+    OPTIONS,
     POS_A,
     POS_B,
     POS_S,
@@ -48,7 +49,7 @@ declare (see above for how each was chosen).
 |---|---|---|---|
 | `ke` | `printed`, `si` | L1 | `printed` k_E = 1.344 (what the thesis computed with); `si` = 0.2139 V s/rad |
 | `process_noise` | `printed`, `physical` | L3 | `printed` Gamma_d of eq. 87; `physical` flips its x-row to eq. 84's sign |
-| `encoder_noise` | `wheel`, `shaft` | L4 | `wheel`: sigma_ENC on the wheel rate as in the vehicle-only output eq. 47 (the spec: it is the reading Table 4.1 follows); `shaft`: on the motor-shaft rate N omega (eqs. 61, 73 read literally) |
+| `encoder_noise` | `wheel`, `shaft` | L4 | `wheel`: sigma_ENC on the wheel rate as in the vehicle-only output eq. 47, chosen by fitting Table 4.1 (so every number computed with encoders counts as fitted); `shaft`: on the motor-shaft rate N omega (eqs. 61, 73 read literally) |
 | `estimator` | `predictor`, `current` | L5 | `predictor`: the regulator uses x(k|k-1) (Matlab's discrete `lqgreg` default); `current`: x(k|k). Closed loop only |
 | `covariance` | `posterior`, `prior` | L5 | `posterior`: P-hat of eq. 88, the estimate-error covariance the text describes; `prior`: P-bar of eq. 89. Kalman tables only |
 
@@ -91,21 +92,36 @@ class _Grids:
 
 
 _CUR = DEFAULT.replace(estimator="current").name
+_AHP = json.loads(THESIS_FILE.read_text())["ahp"]
+SYNTHESIS = Choice("synthesis", **_AHP["synthesis"])  # declared in the thesis file beside the ratings
+
+
+def _computation(name: str, why: str, acts: tuple[str, ...], consumes: tuple[str, ...] = ()) -> Computation:
+    """A computation scored under the default variant; ``acts``: the options acting on its numbers."""
+    return Computation(name, DEFAULT.name, why, choices=tuple(CHOICES[o] for o in acts),
+                       inert=tuple(o for o in OPTIONS if o not in acts), consumes=consumes)
+
+
 COMPUTATIONS = (
-    Computation("ahp_synthesis", "synthesis=raw", "Table 2.1 prints the goodness on the ratings' own "
-                "scale (6.400 for the differential): the ratings enter as given, not normalized; "
-                "read off the goodness cells themselves", fitted=("ahp.goodness.",)),
-    Computation("model", DEFAULT.name, "the vehicle model of Chapter 3 as printed: k_E = 1.344 "
-                "(erratum L1: what the thesis computed with), the printed Gamma_d of eq. 87 (L3)"),
-    Computation("kalman", DEFAULT.name, "the Kalman filter of eqs. 88-89 as printed, P-hat the "
-                "estimate-error covariance the text tabulates; sigma_ENC on the wheel rate (erratum "
-                "L4) was chosen because it fits Table 4.1 (eqs. 61/73 put it on the motor shaft)",
-                fitted=("table4_1.",)),
-    Computation("lqg_loop", DEFAULT.name, "one LQG loop for Table 4.2, the mean closed-loop "
-                "sigma and Fig. 4.25: the Kalman filter's reading, the regulator on the one-step "
-                "prediction x(k|k-1), Matlab's discrete lqgreg default (the thesis works in Matlab, "
-                "Section 3.4)"),
+    Computation("ahp_synthesis", SYNTHESIS.label, "the goodness and overall scores of Table 2.1 from the "
+                "global weights and the ratings", choices=(SYNTHESIS,)),
+    _computation("model", "the vehicle model of Chapter 3 (poles, controllability, observability scans)",
+                 ("ke",)),
+    _computation("kalman_gps", "the steady-state Kalman filter of eqs. 88-89 with the GPS alone (Figs. "
+                 "4.5-4.19, torque and motor models)", ("ke", "process_noise", "covariance")),
+    _computation("kalman", "the steady-state Kalman filter of eqs. 88-89, with and without encoders "
+                 "(Table 4.1, Figs. 4.20, 4.22)", ("ke", "process_noise", "encoder_noise", "covariance")),
+    _computation("lqg_loop", "one LQG loop for Table 4.2, the mean closed-loop sigma and Fig. 4.25: the "
+                 "Kalman filter of Table 4.1 with the regulator of eq. 96", ("ke", "process_noise",
+                                                                            "encoder_noise", "estimator"),
+                 consumes=("kalman",)),
 )
+_COMP = {c.name: c for c in COMPUTATIONS}
+
+
+def _grid(computation: str) -> list[Variant]:
+    """Every variant over the options acting on a computation (its declared one first)."""
+    return Variant.grid(*(c.option for c in _COMP[computation].choices))
 
 
 class _Builder(ReportBuilder):
@@ -123,7 +139,7 @@ class _Builder(ReportBuilder):
     # ---- Table 2.1 ------------------------------------------------------------------------
     def ahp(self) -> None:
         """Table 2.1: row geometric means, local and global weights, goodness and overall score."""
-        doc = json.loads(THESIS_FILE.read_text())["ahp"]
+        doc = _AHP
         root = ahp.Node.from_dict(doc["hierarchy"])
         one = "method=eigen"
         for node in root.walk():
@@ -150,27 +166,25 @@ class _Builder(ReportBuilder):
     def structure(self) -> None:
         """Poles (Fig. 3.7), controllability, eq. 92's point, erratum L7; Figs. 4.11, 4.18."""
         st = self.st
-        ke = Variant.grid("ke")
+        ke = _grid("model")
         for motor, key in ((False, "no_motors"), (True, "motors")):
             F, _ = st.continuous(st.params(0.0, POS_S), motor)
             n_zero = int(np.sum(np.abs(np.linalg.eigvals(F[0])) < 1e-9))
-            self.entry(f"poles.{key}.n_zero", {DEFAULT.name: n_zero})
+            self.entry(f"poles.{key}.n_zero", {DEFAULT.name: n_zero}, computation="model")
         for fwd, sense in ((True, "forward"), (False, "backward")):
             speed = Case(forward=fwd).V
             F, _ = st.continuous(st.params(0.0, POS_S, V=speed), False)
-            self.entry(f"poles.no_motors.alpha.{sense}", {DEFAULT.name: F[0, 1, 1]})
+            self.entry(f"poles.no_motors.alpha.{sense}", {DEFAULT.name: F[0, 1, 1]}, computation="model")
             Fm = {v.name: st.continuous(st.params(0.0, POS_S, V=speed, variant=v), True)[0][0]
                   for v in ke}
             self.entry(f"poles.motors.alpha_prime.{sense}", {n: f[1, 1] for n, f in Fm.items()},
                        computation="model", note="" if fwd else "k_E in SI makes alpha' > 0 backward (erratum L1)")
             if fwd:
                 self.entry("poles.motors.gamma", {n: f[0, 0] for n, f in Fm.items()}, computation="model")
-        self.entry("poles.motors.alpha_prime.backward_C21_H_400", {DEFAULT.name: None},
-                   verdict="not reproducible",
-                   reason="the C21-H-400's constants other than R_a are not given in the thesis")
+        self.entry("poles.motors.alpha_prime.backward_C21_H_400", {DEFAULT.name: None}, computation="model")
         ranks = [st.ctrb_rank(self.c, Case(motor=mo, forward=fw)) for mo in (False, True)
                  for fw in (True, False)]
-        self.entry("controllability.rank", {DEFAULT.name: min(ranks)},
+        self.entry("controllability.rank", {DEFAULT.name: min(ranks)}, computation="model",
                    note="minimum over C along the body, torque and motor models, both senses")
         self._observability()
         self._fig4_11()
@@ -182,43 +196,29 @@ class _Builder(ReportBuilder):
         drops = {}
         for motor in (False, True):
             for fwd in (True, False):
-                for v in Variant.grid("ke"):
+                for v in _grid("model"):
                     drops[(motor, fwd, v.name)] = st.observability_drops(
                         case=Case(motor=motor, forward=fwd), variant=v)
         def sing(key):  # the scan's rank drop; several would be reported, not picked from
             d = drops[key]
             return (d[0] if len(d) == 1 else None), (f"; {len(d)} drops in the scan: "
                                                      + ", ".join(f"{x:.4f}" for x in d) if len(d) > 1 else "")
-        cases: tuple[tuple[str, bool, dict[str, Any]], ...] = (("singularity.L_S", True, {}),
-                             ("singularity.L_S_backward", False, dict(
-                                 thesis=0.8297, printed="0.8297", relation="=", unit="m",
-                                 where="Section 4.2.2.1 ('valid in both senses of motion'), line 1211 "
-                                       "of the seed")))
-        for key, fwd, kw in cases:
+        for key, fwd in (("singularity.L_S", True), ("singularity.L_S_backward", False)):
             value, more = sing((False, fwd, DEFAULT.name))
-            self.entry(key, {DEFAULT.name: value}, note=f"the rank drop of the GPS-only observability "
-                       f"matrix scanned over S from -2 to 3 m, torque model, C at the back, "
-                       f"{'forward' if fwd else 'backward'}" + more, **kw)
+            self.entry(key, {DEFAULT.name: value}, computation="model", note=f"the rank drop of the GPS-only "
+                       f"observability matrix scanned over S from -2 to 3 m, torque model, C at the back, "
+                       f"{'forward' if fwd else 'backward'}" + more)
         inside = lambda s: s is not None and 0.0 <= s <= BODY
         for fwd, sense in ((True, "forward"), (False, "backward")):
-            vals = {}
-            for v in Variant.grid("ke"):
-                d = drops[(True, fwd, v.name)]
-                on_body = [s for s in d if inside(s)]
-                vals[v.name] = on_body[0] if on_body else (d[0] if d else None)
-            s0 = vals[DEFAULT.name]
-            if inside(s0):
-                verdict, why = "differs", (f"the thesis claims full observability for any C and S; with "
-                                           f"motors and GPS only the rank drops at S = {s0:.4f} m from the "
-                                           f"back, inside the body, for every C (erratum L7)")
-            else:
-                verdict, why = "reproduced", ("no rank drop on the body" + (
-                    f" (the drop lies at S = {s0:.4f} m, outside it)" if s0 is not None else ""))
-            self.entry(f"observability_loss.motor_gps.{sense}", vals, thesis=None, relation="=",
-                       unit="m", verdict=verdict, reason=why, computation="model",
-                       where="Section 3.4 / 4.3.1 (claim: observable for any C, S); erratum L7")
+            found = {v.name: drops[(True, fwd, v.name)] for v in _grid("model")}
+            self.entry(f"observability_loss.motor_gps.{sense}",
+                       {n: sum(inside(s) for s in d) for n, d in found.items()}, computation="model",
+                       note="rank drops of the GPS-only observability matrix (motor model, scanned over S from "
+                            "-2 to 3 m, the same for every C) at S = " + "; ".join(
+                                f"`{n.split(',')[0]}`: " + (", ".join(f"{s:.4f}" for s in d) or "none")
+                                for n, d in found.items()) + " m; the body spans 0 to 0.8128 m (erratum L7)")
         any_inside = any(inside(s) for d in drops.values() for s in d)
-        self.entry("observability.rank", {DEFAULT.name: 4 if any_inside else 5},
+        self.entry("observability.rank", {DEFAULT.name: 4 if any_inside else 5}, computation="model",
                    note="4 where a GPS-only rank drop lies on the body (motor model, default variant)")
 
     def _fig4_11(self) -> None:
@@ -296,11 +296,9 @@ class _Builder(ReportBuilder):
         dev = np.abs(hist.std_post / ss - 1.0).max(axis=1)
         ok = dev < 0.01
         k = next(i for i in range(len(ok)) if ok[i:].all()) + 1
-        self.entry("fig4_5.iterations_to_converge", {DEFAULT.name: k},
-                   verdict="not reproducible",
-                   reason="the thesis states neither the configuration, nor P0, nor the tolerance of "
-                          "Fig. 4.5; ours: posterior sigmas within 1 % of steady state from P0 = I, "
-                          "C back, S middle, torque model, GPS only")
+        self.entry("fig4_5.iterations_to_converge", {DEFAULT.name: k}, computation="kalman_gps",
+                   note="posterior sigmas within 1 % of steady state from P0 = I, C back, S middle, torque "
+                        "model, GPS only")
         fig, ax = self.figure("fig4_5", "Convergence of the covariance recursion (eqs. 88-89) from "
                               "P0 = I: posterior sigmas over the updates (C back, S middle, "
                               "torque model, forward).")
@@ -314,12 +312,12 @@ class _Builder(ReportBuilder):
         """S sweeps with C at the back, forward (Fig. 4.6) and backward through the singularity (Fig. 4.7)."""
         st, s = self.st, self.s
         x = sw_f["x"][0]
-        self.entry("fig4_6.forward.x.max", {DEFAULT.name: np.nanmax(x)})
-        self.entry("fig4_6.forward.x.min", {DEFAULT.name: np.nanmin(x)})
+        self.entry("fig4_6.forward.x.max", {DEFAULT.name: np.nanmax(x)}, computation="kalman_gps")
+        self.entry("fig4_6.forward.x.min", {DEFAULT.name: np.nanmin(x)}, computation="kalman_gps")
         s_fine = np.linspace(0.0, 1.2, self.g.n_s_fine)
         sw_b = st.kalman(0.0, s_fine, case=Case(motor=False, forward=False), parallel=self.par)
         xb = np.where(sw_b.failed, np.inf, sw_b["x"])
-        self.entry("singularity.L_S_fig4_7", {DEFAULT.name: s_fine[int(np.argmax(xb))]},
+        self.entry("singularity.L_S_fig4_7", {DEFAULT.name: s_fine[int(np.argmax(xb))]}, computation="kalman_gps",
                    note="peak of the backward S sweep (Fig. 4.7), C at the back")
         for name, sens, grid, sweep in (("fig4_6", "forward", s, sw_f), ("fig4_7", "backward", s_fine, sw_b)):
             fig, axes = self.figure(name, f"States' standard deviations vs the antenna position, C in the "
@@ -341,7 +339,7 @@ class _Builder(ReportBuilder):
         ax.set(xlabel="S from the back [m]", ylabel="sigma_x [m]")
         ax.legend()
         trough = np.diagonal(sw[True]["x"]) if len(c) == len(s) else np.array([np.nan])
-        self.entry("fig4_13.trough", {DEFAULT.name: np.nanmax(trough)},
+        self.entry("fig4_13.trough", {DEFAULT.name: np.nanmax(trough)}, computation="kalman_gps",
                    note="largest cross-track sigma along the diagonal S = C")
         fig, axes = self.figure("fig4_13", "Cross-track sigma over (C, S), forward (left) and backward "
                                 "(right), torque model, GPS only; log colour scale.", ncols=2, width=5.2)
@@ -363,18 +361,16 @@ class _Builder(ReportBuilder):
         cross_f, argmin_f, env_f = self.optimal_antenna(fwd)
         _, argmin_b, env_b = self.optimal_antenna(bwd)
         self.entry("optimal_S.forward", {DEFAULT.name: cross_f if cross_f is not None else argmin_f},
-                   note=f"intersection of the C-front and C-back curves (the thesis' method); "
+                   computation="kalman_gps", note=f"intersection of the C-front and C-back curves (the thesis' method); "
                         f"argmin of the worst case over C: {argmin_f:.4f} m")
-        self.entry("optimal_S.backward", {DEFAULT.name: argmin_b}, thesis=None, unit="m",
-                   verdict="reproduced" if argmin_b < BODY / 3 else "differs",
-                   reason=f"thesis: 'in the back'; ours = argmin over S of the worst case over C "
-                          f"({'in' if argmin_b < BODY / 3 else 'not in'} the back third of the body)")
+        self.entry("optimal_S.backward", {DEFAULT.name: argmin_b}, computation="kalman_gps",
+                   note="argmin over S of the worst case over C")
         kb = int(np.nanargmin(env_b))
-        self.entry("fig4_15.backward.x.total", {DEFAULT.name: env_b[kb]},
+        self.entry("fig4_15.backward.x.total", {DEFAULT.name: env_b[kb]}, computation="kalman_gps",
                    note="worst case over C at the backward optimum")
-        self.entry("fig4_15.backward.back_vs_middle_diff", {DEFAULT.name: abs(env_b[0] - env_b[mid])})
-        self.entry("fig4_15.forward.S_back.x_max", {DEFAULT.name: env_f[0]})
-        self.entry("fig4_15.forward.S_middle.x_max", {DEFAULT.name: env_f[mid]})
+        for key, value in (("fig4_15.backward.back_vs_middle_diff", abs(env_b[0] - env_b[mid])),
+                           ("fig4_15.forward.S_back.x_max", env_f[0]), ("fig4_15.forward.S_middle.x_max", env_f[mid])):
+            self.entry(key, {DEFAULT.name: value}, computation="kalman_gps")
         self._extremes_figure("fig4_15", sw, (argmin_f if cross_f is None else cross_f, argmin_b),
                               "torque model (Fig. 4.15)")
 
@@ -396,7 +392,7 @@ class _Builder(ReportBuilder):
         f = self.st.kalman(c, POS_S, case=Case(motor=False), parallel=self.par)["x"]
         b = self.st.kalman(c, POS_S, case=Case(motor=False, forward=False), parallel=self.par)["x"]
         mid = int(np.argmin(np.abs(c - POS_B)))
-        self.entry("fig4_17.C_middle.backward_over_forward", {DEFAULT.name: b[mid] / f[mid]})
+        self.entry("fig4_17.C_middle.backward_over_forward", {DEFAULT.name: b[mid] / f[mid]}, computation="kalman_gps")
         fig, ax = self.figure("fig4_17", "Cross-track sigma vs C for the best torque-model "
                               "configuration (S and B* in the middle), forward and backward.")
         ax.plot(c, f, label="forward")
@@ -414,22 +410,19 @@ class _Builder(ReportBuilder):
         for fw, key in ((True, "optimal_S.with_motors"), (False, "optimal_S.with_motors.backward")):
             cross, argmin, env = self.optimal_antenna(cases[fw])
             opt[fw] = (cross if cross is not None else argmin, env)
-            kw: dict[str, Any] = {} if fw else {"thesis": 0.4064, "printed": "in the middle", "relation": "~", "unit": "m", "where":
-                                "Section 4.3.2 ('for both backward and forward motion'), "
-                                "line 1352 of the seed"}
-            self.entry(key, {DEFAULT.name: opt[fw][0]},
+            self.entry(key, {DEFAULT.name: opt[fw][0]}, computation="kalman_gps",
                        note=f"intersection of the C-front and C-back curves; argmin of the worst "
-                            f"case: {argmin:.4f} m", **kw)
+                            f"case: {argmin:.4f} m")
         mid = int(np.argmin(np.abs(s - POS_S)))
         self.entry("fig4_19.backward_over_forward", {DEFAULT.name: opt[False][1][mid] / opt[True][1][mid]},
-                   note="worst case over C at S in the middle, backward / forward")
+                   computation="kalman_gps", note="worst case over C at S in the middle, backward / forward")
         self._extremes_figure("fig4_19", sw, (opt[True][0], opt[False][0]), "motor model (Fig. 4.19)")
 
     # ---- Table 4.1 ------------------------------------------------------------------------------
     def table4_1(self) -> None:
         """Table 4.1 for every Kalman variant (motor model, S middle, Ts 0.5 s); Figs. 4.20, 4.22."""
         st, c = self.st, self.c
-        variants = Variant.grid("ke", "process_noise", "encoder_noise", "covariance")
+        variants = _grid("kalman")
         res: dict[str, dict[bool, Sweep]] = {}
         for v in self.progress(variants, desc="Table 4.1 variants"):
             res[v.name] = {enc: st.kalman(c, POS_S, case=Case(encoders=enc), variant=v)
@@ -461,11 +454,8 @@ class _Builder(ReportBuilder):
                 a = np.mean([cells[(cols[0], state, mm)][n] for mm in spans])
                 b = np.mean([cells[(cols[1], state, mm)][n] for mm in spans])
                 vals[n] = 100.0 * (1.0 - b / a)
-            kw = {}
-            if table == "table4_2" and state == "xdot":
-                kw = {"verdict": "not reproducible", "reason": _L6}
             self.entry(f"{table}.improvement.{state}", vals,
-                       computation="kalman" if table == "table4_1" else "lqg_loop", **kw)
+                       computation="kalman" if table == "table4_1" else "lqg_loop")
 
     def _fig4_20(self) -> None:
         """Encoder resolutions 500/1000/2000 PPR (Fig. 4.20)."""
@@ -504,7 +494,7 @@ class _Builder(ReportBuilder):
         """Table 4.2 (Lyapunov closed loop, Ts 0.5 and 0.2 s) for every loop variant; Fig. 4.24."""
         st = self.st
         c = np.linspace(0.0, BODY, self.g.n_c_loop)
-        variants = Variant.grid("ke", "process_noise", "encoder_noise", "estimator")
+        variants = _grid("lqg_loop")
         res: dict[str, dict[float, Sweep]] = {}
         for v in self.progress(variants, desc="Table 4.2 variants"):
             res[v.name] = {Ts: st.closed_loop(c, case=Case(encoders=True, Ts=Ts), variant=v)
@@ -516,8 +506,7 @@ class _Builder(ReportBuilder):
                     f = np.min if mm == "min" else np.max
                     vals = {n: f(r[Ts][state]) for n, r in res.items()}
                     cells[(col, state, mm)] = vals
-                    kw = {"verdict": "not reproducible", "reason": _L6} if state == "xdot" else {}
-                    self.entry(f"table4_2.{col}.{state}.{mm}", vals, computation="lqg_loop", **kw)
+                    self.entry(f"table4_2.{col}.{state}.{mm}", vals, computation="lqg_loop")
             self.entry(f"closed_loop.{col}.x_avg", {n: np.mean(r[Ts]["x"]) for n, r in res.items()},
                        computation="lqg_loop",
                        note="mean over C of the closed-loop cross-track sigma (Lyapunov)")
@@ -603,10 +592,6 @@ class _Builder(ReportBuilder):
         axes[1].axhline(0.1, color="C3", ls=":", label="10 cm")
         axes[1].set(xlabel="t [s]", ylabel="sigma_x [m]", title="ensemble sigma")
         axes[1].legend()
-
-
-_L6 = ("the printed x-dot cells do not follow from the table's own phi and phi-dot cells with "
-       "the formula of Section 4.2.1 (erratum L6)")
 
 
 def run_report(out: Path, quick: bool = False, only: str | None = None, runs: int | None = None,

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.report import Choice
+
 # --------------------------------------------------------------------------- constants
 POS_A, POS_B, POS_S, BODY = 0.2032, 0.4064, 0.4064, 0.8128  # from the back (Table 3.4)
 V_NOMINAL = 4.3542            # 9.7401 mph (erratum L9: Table 3.4's "1.3542" is a misprint)
@@ -31,6 +33,22 @@ OPTIONS: dict[str, tuple[str, str]] = {  # first value = default
     "estimator": ("predictor", "current"),
     "covariance": ("posterior", "prior"),
 }
+
+# The defaults as declared choices: how each was chosen, and for a fitted one the thesis numbers it
+# was fitted to (every number computed under it counts as fitted).
+CHOICES: dict[str, Choice] = {c.option: c for c in (
+    Choice("ke", "printed", "k_E = 1.344 as Table 3.4 prints it, what the thesis computed with (erratum L1)"),
+    Choice("process_noise", "printed", "Gamma_d of eq. 87 as printed (erratum L3)"),
+    Choice("encoder_noise", "wheel", "sigma_ENC on the wheel rate, as in the vehicle-only output eq. 47 "
+           "(eqs. 61/73 put it on the motor shaft, erratum L4): chosen because it fits Table 4.1",
+           fitted_to=("table4_1.",)),
+    Choice("estimator", "predictor", "the regulator on the one-step prediction x(k|k-1), Matlab's discrete "
+           "lqgreg default (the thesis works in Matlab, Section 3.4)"),
+    Choice("covariance", "posterior", "P-hat of eq. 88, the estimate-error covariance the text tabulates "
+           "(erratum L5)"),
+)}
+if [CHOICES[k].value for k in OPTIONS] != [v[0] for v in OPTIONS.values()]:
+    raise ValueError("leonard setup: CHOICES must declare each option's default (its first value)")
 
 
 @dataclass(frozen=True)
