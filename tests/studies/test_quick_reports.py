@@ -9,7 +9,7 @@ neither their values nor their verdicts are compared (performance lives in bench
 m/s, a wrapper drift ~1e-17) whose last bits depend on the order of floating-point operations,
 not on the model; everything physical is many orders above that floor.
 Intentional changes of a number or a verdict update the data file in the same commit, with the
-reason.
+reason. The counts are also written out below, with what moved when the rules changed.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import pytest
 
 from runtime.report import COUNTS, KINDS, VERDICT_RULE
 from runtime.studies import available
+
+COUNTS_ORDER = ("reproduced (independent)", "reproduced (fitted)", "differs", "not reproducible")
 
 DATA = json.loads((Path(__file__).parent / "data" / "quick_report_values.json").read_text())
 RTOL, ATOL = 1e-9, 1e-9
@@ -71,25 +73,47 @@ def test_verdicts_and_the_four_counts(report):
     assert VERDICT_RULE in head and all(c in head for c in COUNTS)
 
 
-def test_one_declared_variant_per_computation(report):
-    """No number is scored under a variant chosen for it alone."""
+# The four counts (independent, fitted, differs, not reproducible) and the checks (hold, fail) of
+# each quick report, written out here. Leonard's were 64, 22, 14, 7 before the fitted choices were
+# declared where they are made: 12 reproductions then moved from independent to fitted, the AHP's
+# two overall scores (computed under the raw synthesis, fitted to Table 2.1) and ten of Table 4.2
+# (computed with the encoder-noise reading fitted to Table 4.1). HOMER's EKF-better claim for the
+# zero-latency gains, which the thesis does not make, became a check (13 -> 12 independent).
+BY_HAND = {"leonard": ((52, 34, 14, 7), (0, 0)), "homer": ((12, 0, 16, 0), (3, 0)),
+          "mpc": ((0, 0, 0, 0), (19, 1)), "whipple": ((20, 0, 0, 0), (2, 0))}
+# Where the fitted reproductions are: per study, id prefix -> how many.
+FITTED = {"leonard": {"ahp": 4, "table4_1": 20, "table4_2": 10}, "homer": {}, "mpc": {}, "whipple": {}}
+# The fitted choices each computation's numbers are computed under (declared or consumed).
+FITTED_CHOICES = {"leonard": {"ahp_synthesis": ["synthesis=raw"], "model": [], "kalman_gps": [],
+                              "kalman": ["encoder_noise=wheel"], "lqg_loop": ["encoder_noise=wheel"]},
+                  "homer": {"latency_model": [], "experiments": [], "tuning": [], "frequency": [],
+                            "onboard_feedback": [], "zero_jerk": []},
+                  "mpc": {"law": [], "noise_law": []}, "whipple": {}}
+
+
+def test_the_counts_written_out(report):
+    name, doc, _ = report
+    counts, checks = BY_HAND[name]
+    assert tuple(doc["counts"][c] for c in COUNTS_ORDER) == counts
+    untimed = [e["count"] for e in doc["entries"] if e["kind"] == "check" and e["unit"] != "ms"]
+    assert (untimed.count("holds"), untimed.count("fails")) == checks
+    fitted: dict[str, int] = {}
+    for e in doc["entries"]:
+        if e["count"] == "reproduced (fitted)":
+            fitted[e["id"].split(".")[0]] = fitted.get(e["id"].split(".")[0], 0) + 1
+    assert fitted == FITTED[name]
+
+
+def test_fitted_choices_per_computation(report):
     name, doc, _ = report
     comps = {c["name"]: c for c in doc["computations"]}
+    assert {n: c["fitted"] for n, c in comps.items()} == FITTED_CHOICES[name]
     for e in doc["entries"]:
         assert e["kind"] in KINDS
-        if len(e["values"]) > 1 or e["computation"]:
+        if e["computation"]:   # scored under its computation's one variant, with its fitted choices
             c = comps[e["computation"]]
-            assert e["default"] == c["variant"], e["id"]
-            fitted = any(e["id"] == f or (f.endswith(".") and e["id"].startswith(f)) for f in c["fitted"])
-            assert e["fitted"] == fitted, e["id"]
+            assert e["default"] == c["variant"] and e["fitted_by"] == c["fitted"], e["id"]
         else:
-            assert not e["fitted"]
+            assert len(e["values"]) == 1 and not e["fitted_by"], e["id"]
         if e["kind"] == "check":
             assert e["thesis"] is None and e["count"] in ("holds", "fails"), e["id"]
-        elif e["count"] == "reproduced (fitted)":
-            assert e["fitted"], e["id"]
-    variants_by_comp: dict = {}
-    for e in doc["entries"]:
-        if e["computation"]:
-            variants_by_comp.setdefault(e["computation"], set()).add(e["default"])
-    assert all(len(v) == 1 for v in variants_by_comp.values()), variants_by_comp

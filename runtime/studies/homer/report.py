@@ -71,8 +71,8 @@ class _Builder(ReportBuilder):
 
     def __init__(self, study: HomerStudy, quick: bool, report, out: Path, par: Parallel | None = None,
                  runs: int | None = None, hardware: PlantOptions = HARDWARE) -> None:
-        report.declare(*COMPUTATIONS)
         super().__init__(report, study.thesis)
+        report.declare(*COMPUTATIONS)
         self.st, self.quick, self.out = study, quick, out
         self.par, self.total_runs = par or Parallel(), runs
         self.hw = study.with_options(hardware)  # the plant of the hardware chapters (V-VII)

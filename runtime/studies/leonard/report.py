@@ -128,8 +128,8 @@ class _Builder(ReportBuilder):
     """Computes every part of the report; one method per part."""
 
     def __init__(self, study: Leonard, grids: _Grids, report, par: Parallel | None = None) -> None:
-        report.declare(*COMPUTATIONS)
         super().__init__(report, load_thesis(THESIS_FILE))
+        report.declare(*COMPUTATIONS)   # after the thesis file: fitted choices name its numbers
         self.st, self.g = study, grids
         self.par = par or Parallel()
         self.progress = _progress()
