@@ -30,8 +30,9 @@ Verdict rules (:data:`VERDICT_RULE`, stated at the top of every report):
 
 A study never sets a verdict: every scored thesis number comes from the study's ``thesis.json``
 with its printed text (and, for a number the thesis makes unreproducible, the reason), and the
-rule above scores it; a claim that no number states becomes a check.  The summary counts: reproduced (independent), reproduced (fitted), differs, not
-reproducible; and the checks that hold and fail.
+rule above scores it; a claim that no number states becomes a check.  The summary counts:
+reproduced (independent), reproduced (fitted), differs, not reproducible; and the checks that
+hold and fail.
 
 The JSON layout::
 
@@ -205,6 +206,7 @@ class Choice:
         if isinstance(self.fitted_to, str):
             raise TypeError(f"Choice {self.label!r}: fitted_to is a tuple of ids, not the string "
                             f"{self.fitted_to!r}")
+        object.__setattr__(self, "fitted_to", tuple(self.fitted_to))  # a list read from a thesis file
 
     @property
     def label(self) -> str:
