@@ -19,17 +19,16 @@ from dataclasses import dataclass
 from itertools import combinations
 from typing import TYPE_CHECKING
 
+import casadi as ca
 import numpy as np
-import sympy as sp
 
-from .equations import Equations, Symbols, mode_loads, sample_states, set_velocities, solve_numeric, system_function
+from .equations import Equations, sample_states, solve_numeric, system_function
 from .model import Model, ModelError
 
 if TYPE_CHECKING:
     from .spatial import Signals
 
 DEFAULT_TOL = 1e-10
-SYMBOLIC_MAX_COORDINATES = 4  # symbolic proofs of the reduced equations stay cheap up to here
 
 
 class CrossCheckError(ModelError):
@@ -49,8 +48,8 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / scale)
 
 
-def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], samples: int = 24,
-               seed: int = 0, tol: float = DEFAULT_TOL, signals: Signals | None = None) -> list[PairResult]:
+def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], signals: Signals, samples: int = 24,
+               seed: int = 0, tol: float = DEFAULT_TOL) -> list[PairResult]:
     """Compare every method pair per mode; returns the worst residual of each comparison.
 
     Parameters
@@ -58,18 +57,18 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
     model : Model
     equations : dict
         ``{(method, mode): Equations}`` from the three methods.
+    signals : spatial.Signals
+        The SX symbols the equations are written in (evaluated as SX functions).
     samples : int
         Number of random states/parameter sets (at least 20).
     seed : int
         Seed of the random generator (fixed, so the manifest is reproducible).
     tol : float
         Largest accepted relative residual.
-    signals : spatial.Signals, optional
-        The SX symbols of equations derived on the CasADi route (evaluated as SX functions).
     """
     rng = np.random.default_rng(seed)
     states = sample_states(model, rng, samples, signals=signals)
-    cfun = _constraint_functions(model, signals) if model.n_constraints else None
+    cfun = _constraint_functions(signals) if model.n_constraints else None
     results: list[PairResult] = []
     for mode in sorted({mode for _, mode in equations}):
         eqs = {meth: e for (meth, md), e in equations.items() if md == mode}
@@ -85,9 +84,7 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], sample
                 results.append(PairResult(mode, f"{a}~{b}", "lambda", res))
         if m and "kane" in eqs and "lagrange" in eqs:
             results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals, cfun)
-            if n <= SYMBOLIC_MAX_COORDINATES and signals is None:
-                results += _reduced_symbolic(model, eqs["lagrange"], eqs["kane"], mode)
-        power = _power_function(model, mode, eqs, signals)
+        power = _power_function(mode, eqs, signals)
         for meth in eqs:
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
                                       _constraint_residual(model, states, sol[meth], cfun)))
@@ -105,18 +102,10 @@ def model_dims(model: Model) -> tuple[int, int]:
     return len(model.q), model.n_constraints
 
 
-def _constraint_functions(model: Model, signals):
+def _constraint_functions(signals: Signals):
     """(q, qd, p) -> (A, Adot qd) as numpy arrays."""
-    if signals is not None:
-        import casadi as ca
-
-        f = ca.Function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
-        return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
-    sym = Symbols.of(model)
-    A = sym.plain(model, model.constraint_rows())
-    Adot_qd = sp.Matrix([sum(A.diff(qk)[i, :].dot(sp.Matrix(sym.qd)) * qdk for qk, qdk in zip(sym.q, sym.qd))
-                         for i in range(A.rows)])
-    return sp.lambdify([sym.q, sym.qd, model.param_symbols], [A, Adot_qd], "numpy")
+    f = ca.Function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
+    return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
 
 
 def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], f) -> float:
@@ -130,37 +119,19 @@ def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray]
     return worst
 
 
-def _power_function(model: Model, mode: str, eqs: dict[str, Equations], signals):
+def _power_function(mode: str, eqs: dict[str, Equations], sig: Signals):
     """``(q, qd, qdd, u, p) -> (dT/dq, dT/dqd, P)``: kinetic energy gradients and the loads' power.
 
-    SymPy route: ``T`` from the bodies, ``P`` the loads' forces dotted with their points' inertial
-    velocities plus their torques dotted with their bodies' angular velocities (a load may depend
-    on the accelerations, e.g. a motor's rotor inertia: the method's own are used). CasADi route:
-    ``T`` of the kinematics and ``P = qd . Q`` with the loads' and gravity's generalized forces,
+    ``T`` of the kinematics and ``P = qd . Q`` with the loads' and gravity's generalized forces
+    (a load may depend on the accelerations, e.g. a motor's rotor inertia: ``(M - M_eff) qdd``),
     shared by the methods, so the balance tests each method's inertial side against ``T``.
     """
-    if signals is not None:
-        import casadi as ca
-
-        sx: dict = next(e.sx for e in eqs.values() if e.sx and "T" in e.sx)
-        sig = signals
-        u = sig.u[mode]
-        Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
-        f = ca.Function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
-                        [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), ca.dot(sig.qd, Q)])
-        return lambda *args: [v.full() for v in f(*args)]
-    from .methods.lagrange import kinetic_energy
-
-    sym = Symbols.of(model)
-    set_velocities(model)
-    P = sp.S.Zero
-    for kind, point, vec, body in mode_loads(model, mode):
-        w = point.vel(model.frame) if kind == "force" else model.body_named(body).frame.ang_vel_in(model.frame)
-        P += vec.dot(w)
-    T = sp.Matrix([sym.plain(model, kinetic_energy(model))])
-    inputs = next(iter(eqs.values())).inputs
-    return sp.lambdify([sym.q, sym.qd, sym.qdd, inputs, model.param_symbols],
-                       [T.jacobian(sym.q), T.jacobian(sym.qd), sym.plain(model, P)], "numpy")
+    sx: dict = next(e.sx for e in eqs.values() if "T" in e.sx)
+    u = sig.u[mode]
+    Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
+    f = ca.Function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
+                    [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), ca.dot(sig.qd, Q)])
+    return lambda *args: [v.full() for v in f(*args)]
 
 
 def _power_residual(model: Model, f, states: list[dict], u_values: list, sol: list[np.ndarray]) -> float:
@@ -184,8 +155,8 @@ def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[d
     """
     n, m = model_dims(model)
     p = n - m
-    ind, dep = kane.pieces["independent"], kane.pieces["dependent"]
-    fl, fk = system_function(model, lag, signals), system_function(model, kane, signals)
+    ind, dep = model.speed_indices()
+    fl, fk = system_function(lag, signals), system_function(kane, signals)
     worst_m, worst_f = 0.0, 0.0
     for s, u in zip(states, u_values):
         pv = [s["p"][k] for k in model.param_symbols]
@@ -201,30 +172,3 @@ def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[d
         worst_f = max(worst_f, _rel(bK.ravel(), S.T @ bL.ravel()))
     return [PairResult(mode, "kane~lagrange", "reduced mass matrix S^T M S", worst_m),
             PairResult(mode, "kane~lagrange", "reduced forcing S^T (Q - h)", worst_f)]
-
-
-def _projection(model: Model, kane: Equations) -> sp.Matrix:
-    """S(q) with qd = S nu, symbolic: independent speeds as identity rows, dependent ones solved."""
-    sym = Symbols.of(model)
-    n, m = model_dims(model)
-    ind, dep = kane.pieces["independent"], kane.pieces["dependent"]
-    A = sym.plain(model, model.constraint_rows())
-    S = sp.zeros(n, n - m)
-    for j, i in enumerate(ind):
-        S[i, j] = 1
-    Sd = -A[:, dep].LUsolve(A[:, ind])
-    for r, i in enumerate(dep):
-        S[i, :] = Sd[r, :]
-    return S
-
-
-def _reduced_symbolic(model: Model, lag: Equations, kane: Equations, mode: str) -> list[PairResult]:
-    """Symbolic proof that Kane's reduced equations are Lagrange's projected on the independent speeds."""
-    n, m = model_dims(model)
-    S = _projection(model, kane)
-    dm = sp.simplify(kane.matrix[:n - m, :] * S - S.T * lag.matrix[:n, :n] * S)
-    df = sp.simplify(kane.rhs[:n - m, :] - S.T * lag.rhs[:n, :])
-    out = []
-    for what, diff in (("reduced mass matrix (symbolic)", dm), ("reduced forcing (symbolic)", df)):
-        out.append(PairResult(mode, "kane~lagrange", what, 0.0 if diff.is_zero_matrix else float("inf")))
-    return out

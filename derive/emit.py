@@ -36,41 +36,14 @@ class Emitted:
     doc: str
 
 
-class _Signals:
-    """The CasADi symbols every function draws its inputs from."""
-
-    def __init__(self, d: Derivation) -> None:
-        md = d.model
-        n = len(md.q)
-        self.q = ca.SX.sym("q", n)
-        self.qd = ca.SX.sym("qd", n)
-        self.p = ca.SX.sym("p", len(md.parameters))
-        self.u = {mode: ca.SX.sym("u", len(e.inputs)) for (meth, mode), e in d.equations.items() if meth == "lagrange"}
-        sym = Symbols.of(md)
-        self.base = {s: self.q[i] for i, s in enumerate(sym.q)}
-        self.base.update({s: self.qd[i] for i, s in enumerate(sym.qd)})
-        self.base.update({s: self.p[i] for i, s in enumerate(md.param_symbols)})
-
-    def converter(self, d: Derivation, mode: str) -> SympyToCasADi:
-        mapping = dict(self.base)
-        mapping.update({s: self.u[mode][i] for i, s in enumerate(d.lagrange(mode).inputs)})
-        return SympyToCasADi(mapping)
-
-
 def build_functions(d: Derivation) -> list[Emitted]:
     """All functions of a model, in a fixed order."""
     md = d.model
-    sig = d.signals if d.signals is not None else _Signals(d)
+    sig = d.signals
     q, qd, p = sig.q, sig.qd, sig.p
     lag = d.lagrange("torque")
     n, m = lag.n, lag.m
-    names = ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T")
-    if lag.sx is not None:  # the CasADi route: already SX in the signals
-        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in names)
-    else:
-        pc = lag.pieces
-        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = sig.converter(d, "torque").matrices(
-            [pc[k] for k in names[:-1]] + [sp.Matrix([pc["T"]])])
+    M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T"))
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc):
@@ -87,22 +60,21 @@ def build_functions(d: Derivation) -> list[Emitted]:
     add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.")
     add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.")
     add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).")
-    if lag.sx is not None and md.gravity_field is not None:
+    if md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
-        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.casadi["f"])],
+        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.sx["f"])],
             f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "
             "constraint manifold).")
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if ("lagrange", mode) not in d.equations:
             continue
         e = d.lagrange(mode)
-        K, r = (e.sx["matrix"], e.sx["rhs"]) if e.sx is not None else sig.converter(d, mode).matrices([e.matrix, e.rhs])
-        z = solve_kkt(K, r, n, m)
+        z = solve_kkt(e.sx["matrix"], e.sx["rhs"], n, m)
         um = sig.u[mode]
         what = "input torques/forces" if mode == "torque" else "motor voltages"
         kane = d.equations.get(("kane", mode))
-        if kane is not None and kane.sx is not None and "qdd" in kane.sx:
+        if kane is not None and "qdd" in kane.sx:
             # Kane's reduced form (p x p solve) is the cheaper graph; the cross-check proves it equal to the KKT's
             add(f"forward_dynamics{suffix}", [("q", q), ("qd", qd), ("u", um), ("p", p)], [("qdd", kane.sx["qdd"])],
                 f"Constrained accelerations qdd from Kane's reduced equations, {what} u.")
@@ -122,11 +94,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if mode in d.linear:
             lin = d.linear[mode]
-            Fm, Gm = _as_sx(sig, [lin.F, lin.G])
-            add(f"linear_model{suffix}", [("p", p)], [("F", Fm), ("G", Gm)],
+            add(f"linear_model{suffix}", [("p", p)], [("F", lin.F), ("G", lin.G)],
                 f"Linearization about the nominal trajectory, states {[str(s) for s in lin.states]}.")
-            (u0,) = SympyToCasADi(sig.base).matrices([sp.Matrix(lin.nominal_inputs)])
-            add(f"nominal_input{suffix}", [("p", p)], [("u0", u0)],
+            add(f"nominal_input{suffix}", [("p", p)], [("u0", lin.nominal_inputs)],
                 "Inputs that hold the nominal trajectory steady (the linearization point).")
             so = lin.second_order
             if so is not None and mode == "torque":
@@ -135,9 +105,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
                     f"{[str(s) for s in lin.states[:len(lin.states) // 2]]}.")
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
-        groups = list(lin.outputs)
-        mats = _as_sx(sig, [lin.outputs[k] for k in groups])
-        add("output_matrix", [("p", p)], list(zip(groups, mats)), "Linearized output matrices per sensor set.")
+        add("output_matrix", [("p", p)], list(lin.outputs.items()), "Linearized output matrices per sensor set.")
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]
@@ -145,13 +113,6 @@ def build_functions(d: Derivation) -> list[Emitted]:
         outs = list(res) if isinstance(res, (list, tuple)) else [res]
         add(alias, ins, list(zip([f.name_out(i) for i in range(f.n_out())], outs)), f"Alias of {target}.")
     return out
-
-
-def _as_sx(sig, mats: list) -> list:
-    """Matrices that are already SX pass; SymPy ones are converted jointly."""
-    if all(isinstance(mt, ca.SX) for mt in mats):
-        return mats
-    return SympyToCasADi(sig.base).matrices(mats)
 
 
 def _sym_like(f: ca.Function, i: int) -> ca.SX:
@@ -192,7 +153,7 @@ def _motor_functions(d: Derivation, sig, add) -> None:
     md = d.model
     q, qd, p, u = sig.q, sig.qd, sig.p, sig.u["torque"]
     sym = Symbols.of(md)
-    conv = sig.converter(d, "torque")
+    conv = sig.converter("torque")
     by_input = {mt.drives: mt for mt in md.motors}
     motors = [by_input[ui] for ui in md.inputs if ui in by_input]
     rates = conv.matrices([sp.Matrix([sym.plain(md, mt.rate) for mt in motors])])[0]

@@ -2,16 +2,17 @@
 
 Each method returns an :class:`Equations`: a square linear system ``matrix @ z = rhs`` in the
 unknowns ``z = [qdd, lam, extra...]`` (``extra`` are method-specific unknowns such as joint
-reactions in Newton-Euler), plus, for methods that have them, the named pieces of the
-Lagrangian form ``M qdd + Mdot qd - G - Q = A^T lam`` with ``Q = D u + Q0``. ``lam`` is the
-reaction force of each no-slip constraint along its declared direction (see ``NoSlip``).
-Systems are kept unsolved; they are solved numerically (cross-check) or in CasADi (emission).
+reactions in Newton-Euler), plus, for Lagrange, the named pieces of the form
+``M qdd + Mdot qd - G - Q = A^T lam`` with ``Q = D u + Q0``. ``lam`` is the reaction force of
+each no-slip constraint along its declared direction (see ``NoSlip``). Everything is CasADi SX
+in the symbols of :class:`spatial.Signals`; systems are kept unsolved and solved numerically
+(cross-check) or late in SX (emission).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import casadi as ca
@@ -30,27 +31,18 @@ MODES = ("torque", "motor")
 class Equations:
     """Canonical, unsolved equations of one method for one input mode.
 
-    All expressions use plain symbols (see :class:`Symbols`): ``q_i``, ``qd_i``, the inputs
-    ``u`` of the mode and the parameters.
+    ``sx`` holds SX in the signals' ``q``, ``qd``, ``qdd``, ``u[mode]`` and ``p``: ``matrix`` and
+    ``rhs`` for every method; Lagrange adds ``M``, ``M_eff``, ``G``, ``Mdot_qd``, ``Q0``, ``D``,
+    ``A``, ``Adot_qd``, ``T``, ``V`` (and ``f``, the holonomic residuals); Kane adds the explicit
+    accelerations ``qdd`` of its reduced form when no load depends on the accelerations.
     """
 
     method: str
     mode: str
     n: int
     m: int
-    matrix: sp.Matrix
-    rhs: sp.Matrix
-    inputs: list
-    pieces: dict = field(default_factory=dict)  # Lagrange: M, Mdot_qd, G, Q0, D, A, Adot_qd, T
-    # the CasADi route (spatial models): matrix, rhs and the Lagrange pieces as SX; then matrix/rhs are None
-    sx: dict | None = None
-
-    @property
-    def casadi(self) -> dict:
-        """The SX pieces of the CasADi route (a clear error for equations formed in SymPy)."""
-        if self.sx is None:
-            raise ValueError(f"{self.method} equations ({self.mode}) were formed in SymPy: no SX pieces")
-        return self.sx
+    inputs: list  # the SymPy input symbols of the mode, in order
+    sx: dict
 
 
 @dataclass
@@ -113,25 +105,7 @@ def mode_loads(model: Model, mode: str) -> list:
     return out
 
 
-def set_velocities(model: Model) -> None:
-    """Give every point used by the model its inertial velocity from its position."""
-    pts = [b.masscenter for b in model.bodies] + [c.point for c in model.constraints]
-    pts += [ld.point for ld in model.loads if isinstance(ld, Force)] + [j.point for j in model.joints]
-    for p in pts:
-        p.set_vel(model.frame, model.velocity(p))
-
-
-def linear_split(exprs: sp.Matrix, unknowns: list) -> tuple[sp.Matrix, sp.Matrix]:
-    """Write ``exprs = 0`` as ``matrix @ unknowns = rhs`` (exprs must be affine in unknowns)."""
-    matrix = exprs.jacobian(unknowns)
-    rhs = -exprs.subs({u: 0 for u in unknowns})
-    if matrix.free_symbols & set(unknowns):
-        raise ModelError("equations are not linear in the accelerations and reactions")
-    return matrix, rhs
-
-
-def sample_states(model: Model, rng: np.random.Generator, count: int,
-                  signals: Signals | None = None) -> list[dict]:
+def sample_states(model: Model, rng: np.random.Generator, count: int, signals: Signals) -> list[dict]:
     """Random states on the constraint manifold and random parameter sets.
 
     The first samples use the defaults and the model's ``crosscheck_parameters`` sets exactly;
@@ -181,12 +155,6 @@ def sample_states(model: Model, rng: np.random.Generator, count: int,
 
 def _constraint_numerics(model: Model, signals):
     """A(q, p) as a callable, and a Newton solver for the dependent coordinates (or None)."""
-    if signals is None:
-        sym = Symbols.of(model)
-        A = sym.plain(model, model.constraint_rows())
-        return sp.lambdify([sym.q, model.param_symbols], A, "numpy"), None
-    import casadi as ca
-
     fA = ca.Function("A", [signals.q, signals.p], [signals.A])
     if not model.holonomic_constraints:
         return (lambda q, p: fA(q, p).full()), None
@@ -230,26 +198,17 @@ def nominal_guess(model: Model) -> list:
     return out
 
 
-def system_function(model: Model, eqs: Equations,
-                    signals: Signals | None = None) -> Callable[..., tuple[np.ndarray, ...]]:
-    """(q, qd, u, p) -> (K, r) as numpy arrays: an SX function on the CasADi route, lambdify otherwise."""
-    if eqs.sx is not None:
-        import casadi as ca
-
-        if signals is None:
-            raise ValueError(f"{eqs.method} equations ({eqs.mode}) are SX: their signals are needed")
-        f = ca.Function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
-                        [eqs.sx["matrix"], eqs.sx["rhs"]])
-        return lambda q, qd, u, p: tuple(np.asarray(v.full(), dtype=float) for v in f(q, qd, u, p))
-    sym = Symbols.of(model)
-    f = sp.lambdify([sym.q, sym.qd, eqs.inputs, model.param_symbols], [eqs.matrix, eqs.rhs], "numpy")
-    return lambda q, qd, u, p: tuple(np.asarray(v, dtype=float) for v in f(q, qd, u, p))
+def system_function(eqs: Equations, signals: Signals) -> Callable[..., tuple[np.ndarray, ...]]:
+    """(q, qd, u, p) -> (K, r) as numpy arrays."""
+    f = ca.Function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
+                    [eqs.sx["matrix"], eqs.sx["rhs"]])
+    return lambda q, qd, u, p: tuple(np.asarray(v.full(), dtype=float) for v in f(q, qd, u, p))
 
 
 def solve_numeric(model: Model, eqs: Equations, samples: list[dict], u_values: list[np.ndarray],
-                  signals: Signals | None = None) -> list[np.ndarray]:
+                  signals: Signals) -> list[np.ndarray]:
     """Solve ``matrix z = rhs`` at each sample; returns z per sample (qdd first, then lam)."""
-    f = system_function(model, eqs, signals)
+    f = system_function(eqs, signals)
     out = []
     for s, u in zip(samples, u_values):
         K, r = f(s["q"], s["qd"], u, [s["p"][p] for p in model.param_symbols])
@@ -274,4 +233,4 @@ def solve_kkt(K: ca.SX, r: ca.SX, n: int, m: int) -> ca.SX:
 
 
 __all__ = ["Equations", "Symbols", "MODES", "mode_inputs", "mode_loads", "motor_substitution", "has_mode",
-           "set_velocities", "linear_split", "sample_states", "solve_numeric", "system_function", "solve_kkt"]
+           "sample_states", "solve_numeric", "system_function", "solve_kkt"]

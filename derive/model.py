@@ -491,7 +491,7 @@ class Model:
             if not sp.Float(p.default).is_finite:
                 raise ModelError(f"{where}: parameter {p.name!r} default {p.default} is not finite")
         for b in self.bodies:
-            mass = float(sp.sympify(b.mass).subs(self.defaults))
+            mass = float(sp.sympify(b.mass).xreplace(self.defaults))
             if not mass > 0:
                 raise ModelError(f"{where}: body {b.name!r} has non-positive mass {mass} at the default parameters")
         self._check_names()
@@ -517,8 +517,9 @@ class Model:
                 raise ModelError(f"{where}: holonomic constraint {h.name!r} must be a position equation f(q) = 0 "
                                  "(no speeds, no explicit time)")
         for b in self.bodies:
+            # principal moments do not depend on the frame: read the matrix in the frame it is written in
             try:
-                I = np.array(b.inertia.to_matrix(b.frame).subs(self.defaults).evalf(), dtype=float)
+                I = np.array(_inertia_matrix(b.inertia, b.frame).xreplace(self.defaults).evalf(), dtype=float)
             except (TypeError, ValueError):
                 continue  # the inertia depends on the coordinates; the mass-matrix check catches trouble
             eig = sorted(np.linalg.eigvalsh((I + I.T) / 2))
@@ -573,8 +574,18 @@ class Model:
             raise ModelError(f"model {self.name!r}: partition q1 {q1} / q2 {q2} must split the coordinates {self.q}")
 
     def _check_symbols(self) -> None:
+        """Every symbol of the description is a parameter, an input, a motor voltage or a coordinate.
+
+        Only the small pieces the model file wrote are read: each frame's orientation relative to
+        the frame it was oriented from, each point's offset from the point it was located from,
+        masses, inertia entries and load components in the frames they are written in, constraint
+        directions, outputs. Nothing is composed into the inertial frame, so the cost grows with
+        the size of the description, not with the depth of the kinematic tree.
+        """
         known = set(self.param_symbols) | set(self.inputs) | {m.voltage for m in self.motors} | {T}
         dyn = set(self.q)
+        frames: dict = {}  # frame -> what first referred to it (for the error message)
+        offsets: set = set()  # points whose offset from the point they were located from is checked
 
         def check(expr, what: str) -> None:
             expr = sp.sympify(expr)
@@ -584,21 +595,104 @@ class Model:
                 raise ModelError(f"model {self.name!r}: {what} uses undefined symbol(s) {names} "
                                  "(declare them as parameters, inputs or coordinates)")
 
+        def vector(vec, what: str) -> None:
+            for comps, frame in Vector(vec).args if not isinstance(vec, Vector) else vec.args:
+                frames.setdefault(frame, what)
+                check(comps, what)
+
+        towards_origin = _towards(self.origin, "_pos_dict")  # point -> the point it was located from
+
+        def point(pt: Point, what: str) -> None:
+            if pt not in towards_origin:
+                raise ModelError(f"model {self.name!r}: {what}: point {pt.name} is not located relative to the "
+                                 f"origin {self.origin.name}")
+            while pt is not self.origin and pt not in offsets:  # up to a point checked from another one
+                offsets.add(pt)
+                b = towards_origin[pt]
+                vector(pt._pos_dict[b], f"{what} (offset of point {pt.name} from {b.name})")
+                pt = b
+
         for b in self.bodies:
             check(b.mass, f"mass of body {b.name!r}")
-            check(b.inertia.to_matrix(b.frame), f"inertia of body {b.name!r}")
-            check(b.masscenter.pos_from(self.origin).to_matrix(self.frame), f"position of body {b.name!r}")
+            frames.setdefault(b.frame, f"body {b.name!r}")
+            for coef, v1, v2 in b.inertia.args:
+                frames.setdefault(v1.args[0][1], f"inertia of body {b.name!r}")
+                frames.setdefault(v2.args[0][1], f"inertia of body {b.name!r}")
+                check(coef, f"inertia of body {b.name!r}")
+            point(b.masscenter, f"position of body {b.name!r}")
         for ld in self.loads:
-            check(ld.vector.to_matrix(self.frame), f"a load on body {ld.body!r}")
+            vector(ld.vector, f"a load on body {ld.body!r}")
+            if isinstance(ld, Force):
+                point(ld.point, f"the point of a load on body {ld.body!r}")
         for c in self.constraints:
-            check(self.constraint_velocity(c), f"constraint {c.name!r}")
+            vector(c.direction, f"constraint {c.name!r}")
+            point(c.point, f"constraint {c.name!r}")
         for h in self.holonomic_constraints:
             check(h.expr, f"holonomic constraint {h.name!r}")
+            if h.reaction is not None:
+                point(h.reaction[0], f"the reaction of holonomic constraint {h.name!r}")
+                vector(h.reaction[1], f"the reaction of holonomic constraint {h.name!r}")
+        for j in self.joints:
+            point(j.point, f"joint {j.name!r}")
+            if j.axis is not None:
+                vector(j.axis, f"the axis of joint {j.name!r}")
+        for sup in self.supports:
+            point(sup.point, f"support {sup.name!r}")
+            vector(sup.direction, f"support {sup.name!r}")
         if self.gravity_field is not None:
-            check(self.gravity_field.to_matrix(self.frame), "the gravity field")
+            vector(self.gravity_field, "the gravity field")
+        for mt in self.motors:
+            for fld in ("rate", "torque_per_input", "N", "k_T", "k_E", "R_a", "J", "f_V"):
+                check(getattr(mt, fld), f"{fld} of motor {mt.name!r}")
         for name, e in self.outputs.items():
             check(e, f"output {name!r}")
+        self._check_frames(frames, check)
 
+    def _check_frames(self, frames: dict, check) -> None:
+        """Each frame's orientation (and relative angular velocity) towards the inertial frame,
+        one adjacent pair at a time, as the model file wrote them."""
+        towards_n = _towards(self.frame, "_dcm_dict")  # frame -> the frame it was oriented from
+        seen: set = set()
+        for frame, what in frames.items():
+            if frame not in towards_n:
+                raise ModelError(f"model {self.name!r}: {what}: frame {frame.name} is not oriented relative to the "
+                                 f"inertial frame {self.frame.name}")
+            while frame is not self.frame and frame not in seen:  # up to a frame checked from another one
+                seen.add(frame)
+                b = towards_n[frame]
+                where = f"the orientation of frame {frame.name} relative to {b.name} ({what})"
+                check(frame._dcm_dict[b], where)
+                if b in frame._ang_vel_dict:
+                    for comps, _ in frame._ang_vel_dict[b].args:
+                        check(comps, where)
+                frame = b
+
+
+def _towards(root, links: str) -> dict:
+    """Breadth-first tree of SymPy points (``_pos_dict``) or frames (``_dcm_dict``) from ``root``:
+    each reachable node -> its neighbour one step closer to ``root`` (the shortest chain, as SymPy's
+    own ``pos_from``/``dcm`` take it)."""
+    parent = {root: None}
+    queue = [root]
+    for node in queue:
+        for nb in getattr(node, links):
+            if nb not in parent:
+                parent[nb] = node
+                queue.append(nb)
+    return parent
+
+
+def _inertia_matrix(dy: Dyadic, fallback: ReferenceFrame) -> sp.Matrix:
+    """A dyadic's matrix in the one frame its terms are written in (no rotation composed), else in
+    ``fallback``."""
+    written = {v.args[0][1] for _, v1, v2 in dy.args for v in (v1, v2)}
+    if len(written) != 1:
+        return dy.to_matrix(fallback)
+    out = sp.zeros(3, 3)
+    for coef, v1, v2 in dy.args:
+        i, j = (list(v.args[0][0]).index(1) for v in (v1, v2))
+        out[i, j] += coef
+    return out
 
 
 def _is_unit(v: Vector) -> bool:

@@ -11,11 +11,9 @@ from typing import Any
 from . import spatial
 from .crosscheck import PairResult, crosscheck
 from .equations import MODES, Equations, has_mode
-from .linearize import LinearModel, linearize, linearize_sx
-from .methods import kane, lagrange, newton_euler
+from .linearize import LinearModel, linearize
 from .model import Model, ModelError
 
-METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
 MODELS_DIR = Path(__file__).parent / "models"
 
 
@@ -26,7 +24,7 @@ class Derivation:
     residuals: list[PairResult]
     linear: dict = field(default_factory=dict)  # mode -> LinearModel
     skipped: dict = field(default_factory=dict)  # method -> why it does not apply
-    signals: Any = None  # spatial.Signals on the CasADi route (the equations are SX in these)
+    signals: Any = None  # spatial.Signals: the equations are SX in these
     timings: dict = field(default_factory=dict)  # stage -> seconds (never written into the manifest)
 
     def lagrange(self, mode: str) -> Equations:
@@ -38,73 +36,37 @@ def available_models() -> list[str]:
 
 
 def load_model(name: str) -> Model:
-    """Import ``derive/models/<name>.py`` and build its description."""
+    """Import ``derive/models/<name>.py`` and build its description (:func:`derive` validates it)."""
     if name not in available_models():
         raise ModelError(f"no model {name!r} in {MODELS_DIR} (have: {', '.join(available_models())})")
     module = importlib.import_module(f"derive.models.{name}")
-    model = module.build()
-    model.validate()
-    return model
-
-
-def casadi_route(model: Model) -> bool:
-    """Spatial models (and planar ones whose bodies leave the plane) go through CasADi SX.
-
-    The SymPy route keeps closed-form unsolved systems, symbolic linear models and the symbolic
-    Kane~Lagrange proof, which are cheap for small planar models; 3-D expressions swell there.
-    """
-    if model.is_spatial:
-        return True
-    try:
-        newton_euler._require_planar(model)
-    except newton_euler.NotApplicable:
-        return True
-    return False
+    return module.build()
 
 
 def derive(model: Model, samples: int = 24) -> Derivation:
-    """Three methods per input mode, cross-checked; linear models where a nominal is declared."""
+    """Validate, then the three methods per input mode in CasADi SX, cross-checked; linear models
+    where a nominal is declared."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     model.validate()
     timings["validation"] = time.perf_counter() - t0
     modes = [mode for mode in MODES if has_mode(model, mode)]
-    if casadi_route(model):
-        equations, skipped, signals = spatial.derive_all(model, modes, timings)
-    else:
-        (equations, skipped), signals = _derive_sympy(model, modes, timings), None
+    equations, skipped, signals = spatial.derive_all(model, modes, timings)
     if len({meth for meth, _ in equations}) < 2:
         raise ModelError(f"model {model.name!r}: fewer than two derivation methods apply, nothing to cross-check "
                          f"({'; '.join(skipped.values())})")
     d = Derivation(model, equations, [], skipped=skipped, signals=signals, timings=timings)
     t0 = time.perf_counter()
     _check_mass_matrix(model, d)
-    d.residuals = crosscheck(model, equations, samples=samples, signals=signals)
+    d.residuals = crosscheck(model, equations, signals, samples=samples)
     timings["cross-check"] = time.perf_counter() - t0
     if model.linearization is not None:
         t0 = time.perf_counter()
         for mode in MODES:
             if ("lagrange", mode) in equations:
-                lin = linearize_sx if signals is not None else linearize
-                d.linear[mode] = lin(model, equations[("lagrange", mode)], *([signals] if signals else []))
+                d.linear[mode] = linearize(model, equations[("lagrange", mode)], signals)
         timings["linearization"] = time.perf_counter() - t0
     return d
-
-
-def _derive_sympy(model: Model, modes: list[str], timings: dict) -> tuple[dict, dict]:
-    equations: dict = {}
-    skipped: dict = {}
-    for mode in modes:
-        for name, method in METHODS.items():
-            if name in skipped:
-                continue
-            t0 = time.perf_counter()
-            try:
-                equations[(name, mode)] = method.derive(model, mode)
-            except newton_euler.NotApplicable as exc:
-                skipped[name] = str(exc)
-            timings[f"{name} ({mode})"] = time.perf_counter() - t0
-    return equations, skipped
 
 
 def _check_mass_matrix(model: Model, d: Derivation) -> None:
@@ -114,7 +76,7 @@ def _check_mass_matrix(model: Model, d: Derivation) -> None:
     from .equations import sample_states
 
     lag = d.lagrange("torque")
-    f, f_eff = _mass_functions(model, lag, d.signals)
+    f, f_eff = _mass_functions(lag, d.signals)
     rng = np.random.default_rng(1)
     pv = [model.defaults[p] for p in model.param_symbols]
     for s in sample_states(model, rng, 3, signals=d.signals):
@@ -128,21 +90,14 @@ def _check_mass_matrix(model: Model, d: Derivation) -> None:
                              "at the default parameters; does every coordinate carry inertia?")
 
 
-def _mass_functions(model: Model, lag: Equations, signals):
-    """M(q, p) and the equations' own matrix M_eff(q, qd, p) as numeric callables."""
-    if signals is not None:
-        import casadi as ca
+def _mass_functions(lag: Equations, signals: spatial.Signals):
+    """M(q, p) and the equations' own matrix M_eff(q, qd, p) (at qdd = 0) as numeric callables."""
+    import casadi as ca
 
-        fm = ca.Function("M", [signals.q, signals.p], [lag.casadi["M"]])
-        fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p], [ca.substitute(lag.casadi["M_eff"], signals.qdd, 0 * signals.qdd)])
-        return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
-    import sympy as sp
-
-    from .equations import Symbols
-
-    sym = Symbols.of(model)
-    return (sp.lambdify([sym.q, model.param_symbols], lag.pieces["M"], "numpy"),
-            sp.lambdify([sym.q, sym.qd, model.param_symbols], lag.pieces["M_eff"], "numpy"))
+    fm = ca.Function("M", [signals.q, signals.p], [lag.sx["M"]])
+    fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p],
+                     [ca.substitute(lag.sx["M_eff"], signals.qdd, 0 * signals.qdd)])
+    return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
 
 
 __all__ = ["Derivation", "derive", "load_model", "available_models", "LinearModel"]

@@ -1,4 +1,4 @@
-"""The three methods for spatial (3-D) models: kinematics in SymPy, everything else in CasADi SX.
+"""The three methods, for every model (planar or 3-D): kinematics in SymPy, everything else in CasADi SX.
 
 SymPy is good at kinematics and bad at large expressions, so it only builds the small pieces:
 each frame's rotation relative to its parent, each point's offset, each relative angular
@@ -31,9 +31,12 @@ from sympy.physics.mechanics import Point, ReferenceFrame
 from sympy.physics.vector import Dyadic, Vector
 
 from .equations import Equations, Symbols, mode_inputs, mode_loads
-from .methods.newton_euler import NotApplicable  # one "method does not apply" error for both routes
 from .model import GROUND, Model, ModelError, T
 from .sym2casadi import SympyToCasADi
+
+
+class NotApplicable(ModelError):
+    """A method cannot derive the model (a joint or reaction it needs is not declared); others still can."""
 
 
 @dataclass
@@ -305,8 +308,7 @@ def lagrange(kin: Kinematics) -> Equations:
               "Q0": Q0, "D": D, "A": kin.A, "Adot_qd": kin.Adot_qd}
     if md.holonomic_constraints:
         pieces["f"] = kin.holonomic()
-    return Equations("lagrange", kin.mode, n, m, None, None, sig.inputs[kin.mode], pieces={},
-                     sx={"matrix": K, "rhs": rhs, **pieces})
+    return Equations("lagrange", kin.mode, n, m, sig.inputs[kin.mode], {"matrix": K, "rhs": rhs, **pieces})
 
 
 def kane(kin: Kinematics) -> Equations:
@@ -323,9 +325,7 @@ def kane(kin: Kinematics) -> Equations:
     if m:
         rows = ca.vertcat(rows, kin.A @ qdd + kin.Adot_qd)
     K, rhs = _split(-rows, qdd)
-    return Equations("kane", kin.mode, n, m, None, None, sig.inputs[kin.mode],
-                     pieces={"independent": ind, "dependent": dep, "reduced_rows": n - m},
-                     sx={"matrix": K, "rhs": rhs, **_explicit(kin, S, ind, dep)})
+    return Equations("kane", kin.mode, n, m, sig.inputs[kin.mode], {"matrix": K, "rhs": rhs, **_explicit(kin, S, ind, dep)})
 
 
 def _explicit(kin: Kinematics, S: ca.SX, ind: list[int], dep: list[int]) -> dict:
@@ -452,7 +452,7 @@ def newton_euler(kin: Kinematics) -> Equations:
                             f"{z.shape[0] - n - m} joint and support reactions); declare the joints (with axes) "
                             "and supports that hold each body")
     K, rhs = _split(-eqs, z)
-    return Equations("newton_euler", kin.mode, n, m, None, None, sig.inputs[kin.mode], sx={"matrix": K, "rhs": rhs})
+    return Equations("newton_euler", kin.mode, n, m, sig.inputs[kin.mode], {"matrix": K, "rhs": rhs})
 
 
 def _normal_pair(kin: Kinematics, j) -> tuple[ca.SX, ca.SX]:
