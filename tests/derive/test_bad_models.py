@@ -76,3 +76,33 @@ def test_failing_model_fails_make_models_and_keeps_generated(tmp_path):
     assert res.returncode == 1
     assert "non-positive mass" in res.stderr and "left unchanged" in res.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_undefined_symbol_in_a_frame_orientation_is_named():
+    md = cart()
+    th = md.q[2]
+    C = md.bodies[0].frame.orientnew("C", "Axis", [th + sp.Symbol("k_tilt"), md.inertial.z])
+    md.force(md.bodies[0].masscenter, md.inputs[0] * C.x, "body")
+    with pytest.raises(ModelError, match=r"model 'cart'.*orientation of frame C relative to B.*undefined symbol\(s\) "
+                                         r"k_tilt"):
+        md.validate()
+
+
+def test_undefined_symbol_in_a_point_offset_is_named():
+    md = cart()
+    G = md.bodies[0].masscenter
+    P = G.locatenew("P", sp.Symbol("k_arm") * md.bodies[0].frame.x)
+    md.force(P, md.inputs[0] * md.inertial.x, "body")
+    with pytest.raises(ModelError, match=r"model 'cart'.*offset of point P from G.*undefined symbol\(s\) k_arm"):
+        md.validate()
+
+
+def test_derivation_validates_once(monkeypatch):
+    from derive.model import Model as M
+    from derive.pipeline import load_model
+
+    calls = []
+    original = M.validate
+    monkeypatch.setattr(M, "validate", lambda self: (calls.append(self.name), original(self))[1])
+    derive(load_model("leonard"), samples=20)
+    assert calls == ["leonard"]

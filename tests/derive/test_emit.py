@@ -1,4 +1,4 @@
-"""Emission: generated CasADi functions and compiled C equal SymPy; generated/ is current and atomic."""
+"""Emission: generated CasADi functions and compiled C equal the derivation's pieces; generated/ is current and atomic."""
 
 from __future__ import annotations
 
@@ -15,21 +15,20 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
-import sympy as sp
 
 from derive.emit import TIMINGS
-from derive.equations import Symbols, sample_states
+from derive.equations import sample_states, system_function
 
 REPO = Path(__file__).resolve().parents[2]
 RNG = np.random.default_rng(3)
 
 
-def _sympy_reference(d, name: str):
-    """Lambdified SymPy expression behind a generated function of the Lagrange pieces."""
-    sym, pc = Symbols.of(d.model), d.lagrange("torque").pieces
+def _derived_piece(d, name: str) -> ca.Function:
+    """The derivation's Lagrange piece (SX) behind a generated function, as a function of (q, qd, p)."""
     key = {"mass_matrix": "M", "constraint_matrix": "A", "constraint_bias": "Adot_qd", "input_matrix": "D",
            "kinetic_gradient": "G", "mass_matrix_dot_qd": "Mdot_qd", "kinetic_energy": "T"}[name]
-    return sp.lambdify([sym.q, sym.qd, d.model.param_symbols], pc[key], "numpy")
+    sig = d.signals
+    return ca.Function(name, [sig.q, sig.qd, sig.p], [d.lagrange("torque").sx[key]])
 
 
 PIECES = ["mass_matrix", "constraint_matrix", "constraint_bias", "input_matrix", "kinetic_gradient",
@@ -37,28 +36,30 @@ PIECES = ["mass_matrix", "constraint_matrix", "constraint_bias", "input_matrix",
 
 
 @pytest.mark.parametrize("name", PIECES)
-def test_generated_pieces_equal_sympy(leonard_derivation, leonard, name):
-    f, ref = leonard.function(name), _sympy_reference(leonard_derivation, name)
-    for s in sample_states(leonard_derivation.model, RNG, 20):
+def test_generated_pieces_equal_the_derivation(leonard_derivation, leonard, name):
+    """The committed function (loaded by the runtime) is the derivation's piece, inputs in the right order."""
+    f, ref = leonard.function(name), _derived_piece(leonard_derivation, name)
+    for s in sample_states(leonard_derivation.model, RNG, 20, leonard_derivation.signals):
         p = np.array([s["p"][k] for k in leonard_derivation.model.param_symbols])
-        args = [s["q"]] + ([s["qd"]] if "qd" in f.in_names else []) + [p]
+        qd = RNG.normal(size=3)  # any speeds: the pieces are defined off the manifold too
+        args = [s["q"]] + ([qd] if "qd" in f.in_names else []) + [p]
         ours = np.asarray(f(*args), dtype=float)
-        theirs = np.asarray(ref(s["q"], s["qd"], p), dtype=float).reshape(np.shape(ours))
+        theirs = np.asarray(ref(s["q"], qd, p), dtype=float).reshape(np.shape(ours))
         np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(theirs).max()))
 
 
 @pytest.mark.parametrize("mode", ["torque", "motor"])
-def test_forward_dynamics_equals_sympy_kkt_solve(leonard_derivation, leonard, mode):
+def test_forward_dynamics_equals_a_numeric_kkt_solve(leonard_derivation, leonard, mode):
+    """forward_dynamics (Kane's reduced form where it applies) and multipliers equal a numpy solve of
+    Lagrange's KKT system."""
     d = leonard_derivation
-    e = d.lagrange(mode)
-    sym = Symbols.of(d.model)
-    K = sp.lambdify([sym.q, sym.qd, e.inputs, d.model.param_symbols], [e.matrix, e.rhs], "numpy")
+    K = system_function(d.lagrange(mode), d.signals)
     suffix = "" if mode == "torque" else "_motor"
-    for s in sample_states(d.model, RNG, 20):
+    for s in sample_states(d.model, RNG, 20, d.signals):
         p = np.array([s["p"][k] for k in d.model.param_symbols])
         u = RNG.normal(size=2) * 5
         Km, r = K(s["q"], s["qd"], u, p)
-        z = np.linalg.solve(np.asarray(Km, float), np.asarray(r, float).ravel())
+        z = np.linalg.solve(Km, r.ravel())
         np.testing.assert_allclose(leonard.function("forward_dynamics" + suffix)(s["q"], s["qd"], u, p), z[:3],
                                    rtol=1e-12, atol=1e-12)
         lam = leonard.function("multipliers" + suffix)(s["q"], s["qd"], u, p)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 import sympy as sp
@@ -59,10 +60,10 @@ def test_single_coordinate_without_inputs_linearized_at_the_bottom(tmp_path):
     (th,) = md.q
     md.linearization = Linearization(states=[th.diff(T), th], nominal={th: -sp.pi / 2, th.diff(T): 0})
     d = derive(md, samples=20)
-    F, G = d.linear["torque"].F, d.linear["torque"].G
+    F, G = ca.Function("lin", [d.signals.p], [d.linear["torque"].F, d.linear["torque"].G])(
+        [p.default for p in md.parameters])
     assert G.shape == (2, 0)
-    vals = {s: p.default for s, p in zip(md.param_symbols, md.parameters)}
-    omega2 = float((-F[0, 1]).subs(vals))
+    omega2 = -float(F[0, 1])
     assert omega2 == pytest.approx(9.81 / (2 / 3 * 0.8), rel=1e-12)  # rod pivoted at one end: 3g/(2l)
     write(d, tmp_path)
     model = runtime.load("pendulum1", root=tmp_path)
@@ -131,3 +132,28 @@ def test_limiter_passes_inputs_without_a_motor(tmp_path):
     u_lim = model.limit_forces([0.0], [0.0], [1e4, 1e4])
     assert u_lim.shape == (2,) and u_lim[1] == 1e4 and u_lim[0] < 1e4
     assert model.motor_voltage([0.0], [0.0], u_lim) == pytest.approx([12.0], rel=1e-12)
+
+
+def test_nominal_input_is_solved_from_steady_motion(tmp_path):
+    """Without nominal_inputs, u0(p) makes the nominal steady: a rod held horizontal needs m g l / 2."""
+    md = pendulum(1)
+    (th,) = md.q
+    md.linearization = Linearization(states=[th.diff(T), th], nominal={th: 0, th.diff(T): 0})
+    write(derive(md, samples=20), tmp_path)
+    model = runtime.load("pendulum1", root=tmp_path)
+    for over in ({}, {"m1": 2.5, "l1": 1.3, "g": 3.7}):
+        p = model.param_vector(over)
+        m, ln, g = (p[model.param_names.index(k)] for k in ("m1", "l1", "g"))
+        u0 = model.nominal_input(p)
+        assert u0 == pytest.approx([m * g * ln / 2], rel=1e-12)
+        assert model.forward_dynamics([0.0], [0.0], u0, p) == pytest.approx([0.0], abs=1e-12)
+
+
+def test_nominal_input_not_determined_by_steady_motion_is_refused():
+    md = pendulum(1)
+    (th,) = md.q
+    (tau2,) = md.input("tau2")
+    md.torque(tau2 * md.inertial.z, "rod1")
+    md.linearization = Linearization(states=[th.diff(T), th], nominal={th: 0, th.diff(T): 0})
+    with pytest.raises(ModelError, match=r"pendulum1.*1 conditions .* for 2 inputs .*give nominal_inputs"):
+        derive(md, samples=20)

@@ -1,8 +1,8 @@
-"""HOMER through the compiler: derivation, cross-check, symbolic equality with the thesis, and
+"""HOMER through the compiler: derivation, cross-check, the derived pieces against the thesis, and
 every emitted function against the thesis' closed forms (tests/oracles/homer_thesis.py).
 
-The symbolic checks compare the Lagrange pieces with eqs. 2.10, 2.31-2.33 and 2.20 exactly.
-The numeric checks run at random states on the constraint manifold, for the symmetric pivot
+The derived Lagrange pieces (SX) are compared with eqs. 2.10, 2.31-2.33, 2.20 and 2.24-2.29 at
+random states (any speeds: these identities do not need the constraint manifold). The checks run at random states on the constraint manifold, for the symmetric pivot
 layout (where alpha = beta = 0, G = Mdot qd = 0) and an asymmetric one (which exercises the
 terms that vanish by symmetry), with the other parameters perturbed so that a parameter mix-up
 cannot hide.
@@ -10,15 +10,15 @@ cannot hide.
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 import sympy as sp
 from scipy.integrate import solve_ivp
 
 import runtime
-from derive.equations import Symbols, solve_numeric
+from derive.equations import solve_numeric
 from tests.conftest import derivation as cached_derivation
-from tests.oracles import align_symbols
 from tests.oracles import homer_thesis as ho
 
 LAYOUTS = {"symmetric": {}, "asymmetric": {"phi1": 0.2, "phi2": 2.3, "phi3": 4.0}}
@@ -37,40 +37,19 @@ def model():
     return runtime.load("homer")
 
 
-def _oracle_names(d) -> dict:
-    """Our plain symbols (theta1, x_d, theta1_d, ...) renamed to the oracle's (th1, xd, th1d, ...)."""
-    sym = Symbols.of(d.model)
-    ren = {}
-    for s, o in zip(sym.q, ho.q):
-        ren[s] = o
-    for s, o in zip(sym.qd, ho.qd):
-        ren[s] = o
-    return ren
+def _piece(d, name: str) -> ca.Function:
+    """A Lagrange piece of the derivation (SX) as a function of (q, qd, p)."""
+    sig = d.signals
+    return ca.Function(name, [sig.q, sig.qd, sig.p], [d.lagrange("torque").sx[name]])
 
 
-def _to_oracle(d, expr):
-    """An expression of ours in the oracle's symbols (coordinates renamed, the rest by name)."""
-    return align_symbols(sp.sympify(expr).xreplace(_oracle_names(d)), ho.SYMBOLS)
-
-
-def _trig_zero(expr) -> bool:
-    """Exact zero test for polynomials in sin/cos: expand the angle sums, rewrite cos^2k as
-    (1 - sin^2)^k and expand; zero iff the expression vanishes identically."""
-    e = sp.expand(sp.expand_trig(sp.expand(expr)))
-
-    def is_cos_pow(t):
-        return t.is_Pow and isinstance(t.base, sp.cos) and t.exp.is_Integer and t.exp >= 2
-
-    def reduce(t):
-        return (1 - sp.sin(t.base.args[0]) ** 2) ** (t.exp // 2) * sp.cos(t.base.args[0]) ** (t.exp % 2)
-
-    return sp.expand(e.replace(is_cos_pow, reduce)) == 0
-
-
-def _matrix_equal(a: sp.Matrix, b: sp.Matrix) -> list:
-    """Indices where two symbolic matrices differ (empty when equal)."""
-    assert a.shape == b.shape
-    return [(i, j) for i in range(a.rows) for j in range(a.cols) if not _trig_zero(a[i, j] - b[i, j])]
+def _derived_states(d, count: int = 4):
+    """(q, random qd, p dict, p vector in the model's order) for both pivot layouts."""
+    rng = np.random.default_rng(13)
+    names = [p.name for p in d.model.parameters]
+    for layout in LAYOUTS:
+        for q, _, _, p in _states(layout, count, seed=int(rng.integers(1000))):
+            yield q, rng.normal(size=6), p, np.array([p[k] for k in names])
 
 
 def _params(layout: str, rng: np.random.Generator) -> dict:
@@ -112,7 +91,7 @@ def test_crosscheck_covers_every_pair(derivation):
         assert got[key] <= 1e-10, key
     ne = derivation.equations[("newton_euler", "torque")]
     # 4 planar bodies x 3 + 3 constraint rows; unknowns 6 qdd + 3 lateral forces + 3 x 2 pivot reactions
-    assert ne.matrix.shape == (15, 15) and ne.m == 3
+    assert ne.sx["matrix"].shape == (15, 15) and ne.m == 3
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -126,7 +105,7 @@ def test_methods_and_thesis_route_agree(derivation, layout):
         samples.append({"q": q, "qd": qd, "p": {s: p[s.name] for s in md.param_symbols}})
         us.append(u)
         ref.append(ho.thesis_qdd(q, qd, u, p))
-    sol = {meth: solve_numeric(md, derivation.equations[(meth, "torque")], samples, us)
+    sol = {meth: solve_numeric(md, derivation.equations[(meth, "torque")], samples, us, derivation.signals)
            for meth in ("newton_euler", "lagrange", "kane")}
     for k, (qdd, lam) in enumerate(ref):
         for meth, z in sol.items():
@@ -145,20 +124,24 @@ def test_methods_and_thesis_route_agree(derivation, layout):
         _close(p["m2"] * a_P, reactions[0] + lam[0] * c2 + (u[0] + u[3]) * c1, what="caster 1 F = m a")
 
 
-# ---- symbolic equality with the thesis -------------------------------------------------------
+# ---- the derived pieces against the thesis ---------------------------------------------------
+def _compare_piece(d, name: str, index: int, atol: float = 1e-12) -> None:
+    f = _piece(d, name)
+    for q, qd, p, pv in _derived_states(d):
+        ref = ho.evaluate_pieces(q, qd, p)[index]
+        _close(np.asarray(f(q, qd, pv)).reshape(ref.shape), ref, rtol=1e-12, atol=atol, what=name)
+
+
 def test_constraint_matrix_is_eq_2_10(derivation):
-    A = _to_oracle(derivation, derivation.lagrange("torque").pieces["A"])
-    assert _matrix_equal(A, ho.constraint_matrix()) == []
+    _compare_piece(derivation, "A", 0)
 
 
 def test_mass_matrix_is_eqs_2_31_to_2_33(derivation):
-    M = _to_oracle(derivation, derivation.lagrange("torque").pieces["M"])
-    assert _matrix_equal(M, ho.mass_matrix()) == []
+    _compare_piece(derivation, "M", 1)
 
 
 def test_input_matrix_is_eq_2_20_term_by_term(derivation):
     """(D u)_j equals the coefficient of qd_j in the printed wheel power sum_i W_i (eq. 2.20)."""
-    D = _to_oracle(derivation, derivation.lagrange("torque").pieces["D"])
     xd, yd, psid = ho.qd[0], ho.qd[1], ho.qd[2]
     W = 0
     for i in range(3):
@@ -166,19 +149,28 @@ def test_input_matrix_is_eq_2_20_term_by_term(derivation):
         a, R, d = ho.psi + th, ho.R, ho.d
         W += ((FR + FL) * sp.cos(a) * xd + (FR + FL) * sp.sin(a) * yd
               + ((FR + FL) * R * sp.sin(th - ph) + (FR - FL) * d) * psid + (FR - FL) * d * ho.qd[3 + i])
-    Du = D * ho.u
-    for j in range(6):
-        assert _trig_zero(Du[j] - sp.diff(W, ho.qd[j])), f"row {j} of D u differs from eq. 2.20"
-    assert _matrix_equal(D, ho.input_matrix()) == []
+    params = [ho.SYMBOLS[k] for k in ho.PARAM_NAMES]
+    dW = sp.lambdify([list(ho.q), list(ho.u), params], [sp.diff(W, v) for v in ho.qd], "numpy")
+    D = _piece(derivation, "D")
+    rng = np.random.default_rng(17)
+    for q, qd, p, pv in _derived_states(derivation):
+        u = rng.normal(scale=30.0, size=6)
+        Du = np.asarray(D(q, qd, pv)) @ u
+        _close(Du, np.array(dW(q, u, [p[k] for k in ho.PARAM_NAMES]), dtype=float), rtol=1e-12, what="D u vs eq. 2.20")
+    _compare_piece(derivation, "D", 2)
 
 
 def test_energy_pieces_match_the_kinematics(derivation):
     """T (eqs. 2.24-2.29), G = dT/dq, Mdot qd, Adot qd; no generalized force besides D u."""
-    pc = derivation.lagrange("torque").pieces
-    assert _trig_zero(_to_oracle(derivation, pc["T"]) - ho.kinetic_energy())
-    for name, ref in (("G", ho.G_vector()), ("Mdot_qd", ho.Mdot_qd()), ("Adot_qd", ho.Adot_qd())):
-        assert _matrix_equal(_to_oracle(derivation, pc[name]), ref) == [], name
-    assert _matrix_equal(pc["Q0"], sp.zeros(6, 1)) == []
+    params = [ho.SYMBOLS[k] for k in ho.PARAM_NAMES]
+    T_ref = sp.lambdify([list(ho.q), list(ho.qd), params], ho.kinetic_energy(), "numpy")
+    T, Q0 = _piece(derivation, "T"), _piece(derivation, "Q0")
+    for q, qd, p, pv in _derived_states(derivation):
+        ref = float(T_ref(q, qd, [p[k] for k in ho.PARAM_NAMES]))
+        assert float(T(q, qd, pv)) == pytest.approx(ref, rel=1e-12)
+        assert np.all(np.asarray(Q0(q, qd, pv)) == 0)
+    for name, index in (("G", 3), ("Mdot_qd", 4), ("Adot_qd", 5)):
+        _compare_piece(derivation, name, index, atol=1e-10)
 
 
 # ---- emitted functions against the closed forms ----------------------------------------------

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 import sympy as sp
 
 from derive.crosscheck import CrossCheckError, crosscheck
-from derive.equations import Symbols, sample_states, solve_numeric
+from derive.equations import sample_states, solve_numeric
 from tests.oracles import leonard_thesis as th
 
 RNG = np.random.default_rng(7)
@@ -29,50 +30,56 @@ def test_all_method_pairs_agree_to_1e_10(leonard_derivation):
     assert max(r.residual for r in res) <= 1e-10
 
 
+def _with(eqs, **sx):
+    """A copy of ``eqs`` with some SX pieces replaced."""
+    return type(eqs)(eqs.method, eqs.mode, eqs.n, eqs.m, eqs.inputs, {**eqs.sx, **sx})
+
+
 def test_crosscheck_fails_loudly_on_a_wrong_method(leonard_derivation):
     d = leonard_derivation
     eqs = dict(d.equations)
     bad = eqs[("kane", "torque")]
     # a sign error in one entry of Kane's mass matrix, as a derivation bug would make
-    wrong = sp.Matrix(bad.matrix)
+    wrong = ca.SX(bad.sx["matrix"])
     wrong[0, 1] = -wrong[0, 1] + 1
-    eqs[("kane", "torque")] = type(bad)(bad.method, bad.mode, bad.n, bad.m, wrong, bad.rhs, bad.inputs, bad.pieces)
+    eqs[("kane", "torque")] = _with(bad, matrix=wrong)
     with pytest.raises(CrossCheckError, match=r"leonard.*torque.*kane~lagrange.*qdd.*residual"):
-        crosscheck(d.model, eqs, samples=20)
+        crosscheck(d.model, eqs, d.signals, samples=20)
 
 
 def test_power_balance_catches_a_wrong_method_alone(leonard_derivation):
-    """A bias error in one method breaks its own power balance dT/dt = P, with no other method
-    consulted, while A qdd + Adot qd (the same appended rows in every method) still holds."""
+    """A bias error in one method breaks its own power balance dT/dt = P (T and P from the kinematics,
+    not from the method's equations), while A qdd + Adot qd (the same appended rows in every
+    method) still holds."""
     from derive.crosscheck import _constraint_functions, _constraint_residual, _power_function, _power_residual
 
     d = leonard_derivation
-    md = d.model
+    md, sig = d.model, d.signals
     good = d.equations[("kane", "torque")]
-    rhs = sp.Matrix(good.rhs)
-    rhs[0] = rhs[0] + sp.Symbol(Symbols.of(md).qd[0].name, real=True)  # a stray velocity term in one row
-    bad = type(good)(good.method, good.mode, good.n, good.m, good.matrix, rhs, good.inputs, good.pieces)
-    states = sample_states(md, np.random.default_rng(3), 20)
+    rhs = ca.SX(good.sx["rhs"])
+    rhs[0] = rhs[0] + sig.qd[0]  # a stray velocity term in one row
+    bad = _with(good, rhs=rhs)
+    states = sample_states(md, np.random.default_rng(3), 20, sig)
     u = [np.random.default_rng(4).normal(scale=3, size=len(good.inputs)) for _ in states]
-    f = _power_function(md, "torque", {"kane": good}, None)
-    ok, wrong = (solve_numeric(md, e, states, u) for e in (good, bad))
+    f = _power_function("torque", {"lagrange": d.lagrange("torque")}, sig)
+    ok, wrong = (solve_numeric(md, e, states, u, sig) for e in (good, bad))
     assert _power_residual(md, f, states, u, ok) < 1e-12
     assert _power_residual(md, f, states, u, wrong) > 1e-3
-    assert _constraint_residual(md, states, wrong, _constraint_functions(md, None)) < 1e-12
+    assert _constraint_residual(md, states, wrong, _constraint_functions(sig)) < 1e-12
 
 
 def test_accelerations_and_constraint_force_equal_eqs_12_13_14(leonard_derivation):
     """Each method's qdd and its multiplier (F_N of eq. 13 = C.29) equal the thesis' closed form."""
     d = leonard_derivation
     md = d.model
-    states = sample_states(md, RNG, 20)
+    states = sample_states(md, RNG, 20, d.signals)
     u = [RNG.normal(scale=3, size=2) for _ in states]
     qv, qdv = sp.symbols("q0:3"), sp.symbols("qd0:3")
     xdd, ydd, phidd, F_N = th.accelerations(qv, qdv, th.C_R, th.C_L)
     names = [p.name for p in md.parameters]
     f = sp.lambdify([qv, qdv, (th.C_R, th.C_L), [th.SYMBOLS[n] for n in names]], [xdd, ydd, phidd, F_N])
     for meth in ("newton_euler", "lagrange"):
-        sols = solve_numeric(md, d.equations[(meth, "torque")], states, u)
+        sols = solve_numeric(md, d.equations[(meth, "torque")], states, u, d.signals)
         for s, uu, z in zip(states, u, sols):
             args = [s["p"][sym] for sym in md.param_symbols]
             ref = np.array(f(s["q"], s["qd"], uu, args), dtype=float)
@@ -80,11 +87,15 @@ def test_accelerations_and_constraint_force_equal_eqs_12_13_14(leonard_derivatio
 
 
 def test_constraint_row_is_eq_21(leonard_derivation):
-    sym = Symbols.of(leonard_derivation.model)
-    A = leonard_derivation.lagrange("torque").pieces["A"]
-    x, y, phi = sym.q
-    L_A = next(s for s in leonard_derivation.model.param_symbols if s.name == "L_A")
-    assert sp.simplify(A - sp.Matrix([[sp.cos(phi), -sp.sin(phi), L_A]])) == sp.zeros(1, 3)
+    d = leonard_derivation
+    sig, names = d.signals, [p.name for p in d.model.parameters]
+    A = ca.Function("A", [sig.q, sig.p], [d.lagrange("torque").sx["A"]])
+    for s in sample_states(d.model, RNG, 20, sig):
+        x, y, phi = s["q"]
+        pv = [s["p"][k] for k in d.model.param_symbols]
+        L_A = pv[names.index("L_A")]
+        np.testing.assert_allclose(np.asarray(A(s["q"], pv)), [[np.cos(phi), -np.sin(phi), L_A]],
+                                   rtol=1e-14, atol=1e-15)
 
 
 def _subs_names(expr, values: dict):
@@ -93,16 +104,18 @@ def _subs_names(expr, values: dict):
 
 @pytest.mark.parametrize("mode", ["torque", "motor"])
 def test_linearization_equals_thesis_closed_forms(leonard_derivation, mode):
-    """F, G equal eqs. 37-42 (torque) and 69-72 (motor) at random parameters, symbolic in them."""
-    lin = leonard_derivation.linear[mode]
+    """F, G (SX functions of the parameters) equal eqs. 37-42 (torque) and 69-72 (motor) at random parameters."""
+    d = leonard_derivation
+    lin = d.linear[mode]
+    f = ca.Function("lin", [d.signals.p], [lin.F, lin.G])
     F_th, G_th = th.linear_torque() if mode == "torque" else th.linear_motor()
     for _ in range(5):
         vals = {k: v * RNG.uniform(0.6, 1.4) for k, v in th.defaults().items()}
         vals["V"] *= RNG.choice([-1, 1])
-        for ours, theirs in ((lin.F, F_th), (lin.G, G_th)):
-            a = np.array(_subs_names(ours, vals), dtype=float)
+        ours = f([vals[p.name] for p in d.model.parameters])
+        for a, theirs in zip(ours, (F_th, G_th)):
             b = np.array(_subs_names(theirs, vals), dtype=float)
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-12, atol=1e-12)
 
 
 def test_poles_of_fig_3_7(leonard):

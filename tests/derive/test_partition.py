@@ -9,18 +9,15 @@ import numpy as np
 import pytest
 
 from derive import partition
-from derive.emit import _Signals, solve_kkt
+from derive.emit import solve_kkt
 from derive.equations import sample_states
 from tests.conftest import derivation
 
 
 def _pieces(name: str):
     d = derivation(name)
-    sig = _Signals(d)
-    pc = d.lagrange("torque").pieces
-    M, G, Mdot_qd, Q0, D, A, Adot_qd = sig.converter(d, "torque").matrices(
-        [pc["M"], pc["G"], pc["Mdot_qd"], pc["Q0"], pc["D"], pc["A"], pc["Adot_qd"]])
-    return d, sig, M, Mdot_qd - G - Q0, D, A, Adot_qd
+    pc = d.lagrange("torque").sx
+    return d, d.signals, pc["M"], pc["Mdot_qd"] - pc["G"] - pc["Q0"], pc["D"], pc["A"], pc["Adot_qd"]
 
 
 @pytest.mark.parametrize("name", ["leonard", "homer"])
@@ -28,13 +25,12 @@ def test_every_split_reproduces_forward_dynamics(name):
     d, sig, M, h, D, A, Adot_qd = _pieces(name)
     n, m = A.shape[1], A.shape[0]
     e = d.lagrange("torque")
-    K, r = sig.converter(d, "torque").matrices([e.matrix, e.rhs])
-    qdd = solve_kkt(K, r, n, m)[:n]
+    qdd = solve_kkt(e.sx["matrix"], e.sx["rhs"], n, m)[:n]
     proj = partition.project(M, h, D, A, Adot_qd)
     u = sig.u["torque"]
     splits = [list(c) for k in range(1, n) for c in itertools.combinations(range(n), k)]
     rng = np.random.default_rng(5)
-    states = sample_states(d.model, rng, 3)
+    states = sample_states(d.model, rng, 3, d.signals)
     for i1 in splits[:: max(1, len(splits) // 12)]:
         i2 = [i for i in range(n) if i not in i1]
         red = partition.reduce(M, proj, i1, i2)
