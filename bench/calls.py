@@ -3,8 +3,7 @@
     make bench                 (builds the shared libraries first)
     python bench/calls.py [--model leonard] [--function forward_dynamics] [--samples 20000]
 
-Routes: SymPy lambdify (the derivation's own expressions, with numpy's solve where the
-function solves a system), a CasADi Function called with numpy arrays, the runtime's call
+Routes: a CasADi Function called with numpy arrays, the runtime's call
 path (buffers) on the CasADi VM and on the compiled library, the runtime's batch (map) on
 both, and the floor: the generated C called in a C loop. Ratios are against the floor.
 Timings only; nothing here asserts.
@@ -55,30 +54,6 @@ def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
     return vals
 
 
-def sympy_route(model_name: str, fname: str):
-    """A callable evaluating the same quantity from the SymPy derivation (None if not covered)."""
-    import sympy as sp
-
-    from derive.equations import Symbols
-    from derive.pipeline import derive, load_model
-
-    if fname != "forward_dynamics":
-        return None
-    d = derive(load_model(model_name))
-    e = d.lagrange("torque")
-    if e.sx is not None:  # derived on the CasADi route: there are no SymPy equations to lambdify
-        return None
-    sym = Symbols.of(d.model)
-    f = sp.lambdify([sym.q, sym.qd, e.inputs, d.model.param_symbols], [e.matrix, e.rhs], "numpy")
-    n = e.n
-
-    def call(q, qd, u, p):
-        K, r = f(q, qd, u, p)
-        return np.linalg.solve(np.asarray(K, float), np.asarray(r, float).ravel())[:n]
-
-    return call
-
-
 def c_floor(model, fname: str, vals, calls: int) -> float | None:
     lib = model.folder / f"lib{model.name}.so"
     if not lib.exists():
@@ -96,10 +71,6 @@ def bench(model_name: str, fname: str, samples: int) -> list[tuple[str, float, f
     rows = []
     m_vm = runtime.load(model_name, backend="casadi")
     vals = sample_inputs(m_vm, fname, rng)
-    sym = sympy_route(model_name, fname)
-    if sym is not None:
-        t = per_call(lambda: sym(*vals), 2000)
-        rows.append(("SymPy lambdify + numpy solve", t, t))
     f_vm = m_vm.function(fname)
     t = per_call(lambda: f_vm.casadi(*vals), 5000)
     rows.append(("CasADi Function called with numpy", t, t))

@@ -104,6 +104,8 @@ def model_dims(model: Model) -> tuple[int, int]:
 
 def _constraint_functions(signals: Signals):
     """(q, qd, p) -> (A, Adot qd) as numpy arrays."""
+    if signals.A is None or signals.Adot_qd is None:
+        raise ValueError("the signals carry no constraint rows (spatial.derive_all sets them)")
     f = ca.Function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
     return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
 

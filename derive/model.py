@@ -2,9 +2,9 @@
 
 A model reads like its free-body diagram: parameters, coordinates, frames and points
 (``sympy.physics.mechanics`` objects), rigid bodies, no-slip constraints, loads, inputs,
-actuators, outputs and an optional nominal trajectory. The derivation methods in
-``derive/methods`` all read the same description; nothing model-specific lives outside the
-model file.
+actuators, outputs and an optional nominal trajectory. The three derivation methods
+(``derive/spatial.py``, in CasADi SX) all read the same description; nothing model-specific
+lives outside the model file.
 
 Three-dimensional mechanisms use the same description: bodies with a full inertia dyadic,
 one uniform gravity field (:meth:`Model.gravity`), holonomic constraints as position
@@ -600,13 +600,16 @@ class Model:
                 frames.setdefault(frame, what)
                 check(comps, what)
 
-        towards_origin = _towards(self.origin, "_pos_dict")  # point -> the point it was located from
+        origin = self.origin
+        if origin is None:
+            raise ModelError(f"model {self.name!r}: no inertial frame declared")
+        towards_origin = _towards(origin, "_pos_dict")  # point -> the point it was located from
 
         def point(pt: Point, what: str) -> None:
             if pt not in towards_origin:
                 raise ModelError(f"model {self.name!r}: {what}: point {pt.name} is not located relative to the "
-                                 f"origin {self.origin.name}")
-            while pt is not self.origin and pt not in offsets:  # up to a point checked from another one
+                                 f"origin {origin.name}")
+            while pt is not origin and pt not in offsets:  # up to a point checked from another one
                 offsets.add(pt)
                 b = towards_origin[pt]
                 vector(pt._pos_dict[b], f"{what} (offset of point {pt.name} from {b.name})")
@@ -651,13 +654,14 @@ class Model:
     def _check_frames(self, frames: dict, check) -> None:
         """Each frame's orientation (and relative angular velocity) towards the inertial frame,
         one adjacent pair at a time, as the model file wrote them."""
-        towards_n = _towards(self.frame, "_dcm_dict")  # frame -> the frame it was oriented from
+        N = self.inertial
+        towards_n = _towards(N, "_dcm_dict")  # frame -> the frame it was oriented from
         seen: set = set()
         for frame, what in frames.items():
             if frame not in towards_n:
                 raise ModelError(f"model {self.name!r}: {what}: frame {frame.name} is not oriented relative to the "
-                                 f"inertial frame {self.frame.name}")
-            while frame is not self.frame and frame not in seen:  # up to a frame checked from another one
+                                 f"inertial frame {N.name}")
+            while frame is not N and frame not in seen:  # up to a frame checked from another one
                 seen.add(frame)
                 b = towards_n[frame]
                 where = f"the orientation of frame {frame.name} relative to {b.name} ({what})"

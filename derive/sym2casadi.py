@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import casadi as ca
 import sympy as sp
+from sympy.core.function import AppliedUndef
 
 _UNARY = {
     sp.sin: ca.sin, sp.cos: ca.cos, sp.tan: ca.tan, sp.asin: ca.asin, sp.acos: ca.acos,
@@ -77,7 +78,10 @@ class SympyToCasADi:
         if e is sp.E:
             return ca.SX(float(sp.E))
         if e.is_Symbol:
-            raise ConversionError(f"symbol {e} is not an input of the function being emitted")
+            raise ConversionError(f"symbol {e} is not an input of the function being emitted (not a coordinate, "
+                                  "speed, input or parameter)")
+        if isinstance(e, AppliedUndef) or isinstance(e, sp.Derivative):
+            raise ConversionError(f"{e} is a function of time that is not a coordinate of the model (or its rate)")
         if e.is_Add:
             args = [conv(a) for a in e.args]
             total = args[0]
