@@ -42,7 +42,7 @@ def condition_number_spd(S: ca.SX) -> ca.SX:
     if k == 2:
         tr, det = S[0, 0] + S[1, 1], S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         disc = ca.sqrt(ca.fmax((tr / 2) ** 2 - det, 0))
-        return (tr / 2 + disc) / (tr / 2 - disc)
+        return (tr / 2 + disc) / ca.fmax(tr / 2 - disc, 0)  # a rounded e_min <= 0 is singular: +inf
     if k != 3:
         raise NotImplementedError("closed-form conditioning is implemented for up to 3 controlled coordinates")
     qm = ca.trace(S) / 3
@@ -55,5 +55,5 @@ def condition_number_spd(S: ca.SX) -> ca.SX:
     r = ca.fmin(ca.fmax(ca.det(Bm) / 2, -1), 1)
     phi = ca.acos(r) / 3
     e_max = qm + 2 * p * ca.cos(phi)
-    e_min = qm + 2 * p * ca.cos(phi + 2 * ca.pi / 3)
+    e_min = ca.fmax(qm + 2 * p * ca.cos(phi + 2 * ca.pi / 3), 0)  # a rounded e_min <= 0 is singular: +inf
     return ca.if_else(spread, e_max / e_min, 1)

@@ -16793,6 +16793,8 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
   a110=cos(a110);
   a030=(a030*a110);
   a010=(a010+a030);
+  a030=0.;
+  a010=casadi_fmax(a010,a030);
   a001=(a001/a010);
   a000=(a000?a001:0);
   a000=(a000+a089);
