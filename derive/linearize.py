@@ -125,8 +125,10 @@ def _nominal_inputs(model: Model, lin, eqs: Equations, sig: Signals, q0: ca.SX, 
     """The inputs u0(p) that hold the nominal motion steady (independent accelerations zero).
 
     Declared ones are taken as given; otherwise, since the independent accelerations are affine in
-    the inputs, ``acc = B(p) u + c(p)`` at the nominal point, u0 solves ``B u0 = -c`` (B square).
-    Either way the accelerations at u0 are checked to vanish at the default parameters.
+    the inputs, ``acc = B(p) u + c(p)`` at the nominal point, u0 solves ``B u0 = -c`` (B square, or
+    with more rows than inputs and full column rank: the normal equations, exact when the
+    conditions are consistent). Either way the accelerations at u0 are checked to vanish at the
+    default parameters.
     """
     ind, _ = model.speed_indices()
     n, m = len(model.q), model.n_constraints
@@ -144,22 +146,27 @@ def _nominal_inputs(model: Model, lin, eqs: Equations, sig: Signals, q0: ca.SX, 
         if ca.depends_on(B, u):
             raise ModelError(f"model {model.name!r}: the independent accelerations are not affine in the inputs "
                              f"{eqs.inputs}; give nominal_inputs")
-        if B.shape[0] != B.shape[1]:
+        if B.shape[0] < B.shape[1]:
             raise ModelError(f"model {model.name!r}: steady motion gives {B.shape[0]} conditions (independent "
                              f"accelerations zero) for {B.shape[1]} inputs {eqs.inputs}, so it does not determine the "
                              "nominal inputs; give nominal_inputs")
         Bv = np.asarray(ca.Function("B", [sig.p], [B])(pv))
         if np.linalg.cond(Bv) > 1e12:
-            raise ModelError(f"model {model.name!r}: no input keeps the nominal trajectory steady (the inputs "
-                             f"{eqs.inputs} do not act on the independent accelerations at the defaults); "
-                             "give nominal_inputs")
+            raise ModelError(f"model {model.name!r}: steady motion does not determine the nominal inputs (the inputs "
+                             f"{eqs.inputs} do not act independently on the independent accelerations at the "
+                             "defaults); give nominal_inputs")
         c = ca.substitute(acc, u, ca.DM.zeros(u.shape))
-        u0 = ca.SX.zeros(u.shape) if c.is_zero() else ca.solve(B, -c)
+        if c.is_zero():
+            u0 = ca.SX.zeros(u.shape)
+        elif B.shape[0] == B.shape[1]:
+            u0 = ca.solve(B, -c)
+        else:  # more conditions than inputs: the unique solution when they are consistent (checked below)
+            u0 = ca.solve(B.T @ B, -B.T @ c)
     f = ca.Function("acc", [sig.p], [ca.substitute(acc, u, u0), qd0, u0])
     accv, qdv, u0v = (np.asarray(v, dtype=float).ravel() for v in f(pv))
     scale = max(1.0, float(np.max(np.abs(qdv), initial=0.0)))
     if np.max(np.abs(accv), initial=0.0) > 1e-9 * scale:
-        given = f"inputs {u0v.tolist()}" if declared else f"the solved inputs {u0v.tolist()}"
+        given = f"inputs {u0v.tolist()}" if declared else f"the best inputs {u0v.tolist()} (no input holds it)"
         raise ModelError(f"model {model.name!r}: the nominal motion is not steady with {given}: independent "
                          f"accelerations {accv.tolist()} at the defaults")
     return u0

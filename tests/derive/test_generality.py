@@ -157,3 +157,14 @@ def test_nominal_input_not_determined_by_steady_motion_is_refused():
     md.linearization = Linearization(states=[th.diff(T), th], nominal={th: 0, th.diff(T): 0})
     with pytest.raises(ModelError, match=r"pendulum1.*1 conditions .* for 2 inputs .*give nominal_inputs"):
         derive(md, samples=20)
+
+
+def test_nominal_no_input_can_hold_is_refused():
+    """Two rods held horizontal by one base torque: more conditions than inputs, and inconsistent."""
+    md = pendulum(2)
+    th1, th2 = md.q
+    md.linearization = Linearization(states=[th1.diff(T), th2.diff(T), th1, th2],
+                                     nominal={th1: 0, th2: 0, th1.diff(T): 0, th2.diff(T): 0})
+    with pytest.raises(ModelError, match=r"'pendulum2': the nominal motion is not steady with the best inputs .*no input "
+                                         r"holds it.*independent accelerations"):
+        derive(md, samples=20)
