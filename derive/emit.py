@@ -50,42 +50,14 @@ ROUTES = {
 }
 
 
-class _Signals:
-    """The CasADi symbols every function draws its inputs from."""
-
-    def __init__(self, d: Derivation) -> None:
-        md = d.model
-        n = len(md.q)
-        self.q = ca.SX.sym("q", n)
-        self.qd = ca.SX.sym("qd", n)
-        self.qdd = ca.SX.sym("qdd", n)
-        self.p = ca.SX.sym("p", len(md.parameters))
-        self.u = {mode: ca.SX.sym("u", len(e.inputs)) for (meth, mode), e in d.equations.items() if meth == "lagrange"}
-        sym = Symbols.of(md)
-        self.base = {s: self.q[i] for i, s in enumerate(sym.q)}
-        self.base.update({s: self.qd[i] for i, s in enumerate(sym.qd)})
-        self.base.update({s: self.p[i] for i, s in enumerate(md.param_symbols)})
-
-    def converter(self, d: Derivation, mode: str) -> SympyToCasADi:
-        mapping = dict(self.base)
-        mapping.update({s: self.u[mode][i] for i, s in enumerate(d.lagrange(mode).inputs)})
-        return SympyToCasADi(mapping)
-
-
 def build_functions(d: Derivation) -> list[Emitted]:
     """All functions of a model, in a fixed order."""
     md = d.model
-    sig = d.signals if d.signals is not None else _Signals(d)
+    sig = d.signals
     q, qd, p = sig.q, sig.qd, sig.p
     lag = d.lagrange("torque")
     n, m = lag.n, lag.m
-    names = ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T")
-    if lag.sx is not None:  # the CasADi route: already SX in the signals
-        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in names)
-    else:
-        pc = lag.pieces
-        M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = sig.converter(d, "torque").matrices(
-            [pc[k] for k in names[:-1]] + [sp.Matrix([pc["T"]])])
+    M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T"))
     energy_route, mass_route = "lagrange", "lagrange"
     if "torque" in d.trees:  # the tree's O(n) energy graph gives O(n) derivatives; CRBA the mass matrix
         pc = d.trees["torque"].pieces(sig, "torque")
@@ -109,17 +81,17 @@ def build_functions(d: Derivation) -> list[Emitted]:
     add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", energy_route)
     add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.", energy_route)
     add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).", energy_route)
-    if lag.sx is not None and md.gravity_field is not None:
+    if md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
-        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.casadi["f"])],
+        add("holonomic_residual", [("q", q), ("p", p)], [("f", lag.sx["f"])],
             f"Residuals f(q) of the holonomic constraints {[h.name for h in md.holonomic_constraints]} (zero on the "
             "constraint manifold).", "kinematics")
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if ("lagrange", mode) not in d.equations:
             continue
         e = d.lagrange(mode)
-        K, r = (e.sx["matrix"], e.sx["rhs"]) if e.sx is not None else sig.converter(d, mode).matrices([e.matrix, e.rhs])
+        K, r = e.sx["matrix"], e.sx["rhs"]
         um = sig.u[mode]
         what = "input torques/forces" if mode == "torque" else "motor voltages"
         ins = [("q", q), ("qd", qd), ("u", um), ("p", p)]
@@ -129,8 +101,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
         qdd_routes, lam_routes = {}, {}
         kane = d.equations.get(("kane", mode))
         if kane is not None and (m or mode not in trees):  # without constraints Kane's is a flat n x n solve
-            explicit = kane.pieces.get("explicit_qdd")
-            kane_qdd = explicit() if explicit is not None else None
+            kane_qdd = kane.explicit_qdd()
             if kane_qdd is not None:
                 qdd_routes["kane"] = kane_qdd
         if mode in trees:
@@ -158,11 +129,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if mode in d.linear:
             lin = d.linear[mode]
-            Fm, Gm = _as_sx(sig, [lin.F, lin.G])
-            add(f"linear_model{suffix}", [("p", p)], [("F", Fm), ("G", Gm)],
+            add(f"linear_model{suffix}", [("p", p)], [("F", lin.F), ("G", lin.G)],
                 f"Linearization about the nominal trajectory, states {[str(s) for s in lin.states]}.")
-            (u0,) = SympyToCasADi(sig.base).matrices([sp.Matrix(lin.nominal_inputs)])
-            add(f"nominal_input{suffix}", [("p", p)], [("u0", u0)],
+            add(f"nominal_input{suffix}", [("p", p)], [("u0", lin.nominal_inputs)],
                 "Inputs that hold the nominal trajectory steady (the linearization point).")
             so = lin.second_order
             if so is not None and mode == "torque":
@@ -171,9 +140,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
                     f"{[str(s) for s in lin.states[:len(lin.states) // 2]]}.")
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
-        groups = list(lin.outputs)
-        mats = _as_sx(sig, [lin.outputs[k] for k in groups])
-        add("output_matrix", [("p", p)], list(zip(groups, mats)), "Linearized output matrices per sensor set.")
+        add("output_matrix", [("p", p)], list(lin.outputs.items()), "Linearized output matrices per sensor set.")
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]
@@ -207,15 +174,8 @@ def _inverse_dynamics_functions(d: Derivation, sig, M, h, add) -> None:
         return
     add("inverse_dynamics", [("q", q), ("qd", qd), ("qdd", qdd), ("p", p)], [("tau", M @ qdd + h)], doc)
     lag = d.lagrange("torque")
-    if md.gravity_field is not None and lag.sx is not None:
+    if md.gravity_field is not None:
         add("generalized_gravity", [("q", q), ("p", p)], [("tau_g", ca.gradient(lag.sx["V"], q))], gdoc)
-
-
-def _as_sx(sig, mats: list) -> list:
-    """Matrices that are already SX pass; SymPy ones are converted jointly."""
-    if all(isinstance(mt, ca.SX) for mt in mats):
-        return mats
-    return SympyToCasADi(sig.base).matrices(mats)
 
 
 def _sym_like(f: ca.Function, i: int) -> ca.SX:
@@ -256,7 +216,7 @@ def _motor_functions(d: Derivation, sig, add) -> None:
     md = d.model
     q, qd, p, u = sig.q, sig.qd, sig.p, sig.u["torque"]
     sym = Symbols.of(md)
-    conv = sig.converter(d, "torque")
+    conv = sig.converter("torque")
     by_input = {mt.drives: mt for mt in md.motors}
     motors = [by_input[ui] for ui in md.inputs if ui in by_input]
     rates = conv.matrices([sp.Matrix([sym.plain(md, mt.rate) for mt in motors])])[0]

@@ -64,15 +64,37 @@ static const casadi_int casadi_s2[3] = {1, 3, 1};
 
 /* constraint_matrix:(q[3],p[14])->(A[1x3]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1;
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][2] : 0;
   a1=cos(a0);
   if (res[0]!=0) res[0][0]=a1;
   a0=sin(a0);
-  a0=(-a0);
-  if (res[0]!=0) res[0][1]=a0;
-  a0=arg[1]? arg[1][4] : 0;
-  if (res[0]!=0) res[0][2]=a0;
+  a2=(-a0);
+  if (res[0]!=0) res[0][1]=a2;
+  a2=arg[1]? arg[1][4] : 0;
+  a3=(a0*a2);
+  a4=arg[0]? arg[0][0] : 0;
+  a3=(a3+a4);
+  a5=arg[1]? arg[1][5] : 0;
+  a6=(a0*a5);
+  a6=(a6+a4);
+  a3=(a3-a6);
+  a3=(a3*a0);
+  a6=(a5*a0);
+  a0=(a0*a6);
+  a3=(a3+a0);
+  a2=(a1*a2);
+  a0=arg[0]? arg[0][1] : 0;
+  a2=(a2+a0);
+  a6=(a1*a5);
+  a6=(a6+a0);
+  a2=(a2-a6);
+  a2=(a2*a1);
+  a3=(a3+a2);
+  a5=(a5*a1);
+  a1=(a1*a5);
+  a3=(a3+a1);
+  if (res[0]!=0) res[0][2]=a3;
   return 0;
 }
 

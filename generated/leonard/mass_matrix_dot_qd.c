@@ -32,7 +32,6 @@ extern "C" {
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
-#define casadi_sq CASADI_PREFIX(sq)
 
 /* Symbol visibility in DLLs */
 #ifndef CASADI_SYMBOL_EXPORT
@@ -49,8 +48,6 @@ extern "C" {
   #endif
 #endif
 
-casadi_real casadi_sq(casadi_real x) { return x*x;}
-
 /* Configuration this file was compiled with */
 CASADI_SYMBOL_EXPORT void mass_matrix_dot_qd_casadi_version(int* major, int* minor, int* patch) {
   *major = 3;
@@ -65,34 +62,107 @@ static const casadi_int casadi_s1[3] = {14, 1, 1};
 
 /* mass_matrix_dot_qd:(q[3],qd[3],p[14])->(Mdot_qd[3]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1, a2, a3, a4, a5;
-  a0=arg[1]? arg[1][2] : 0;
-  a1=casadi_sq(a0);
-  a2=arg[2]? arg[2][5] : 0;
-  a3=arg[2]? arg[2][0] : 0;
-  a2=(a2*a3);
-  a3=arg[0]? arg[0][2] : 0;
-  a4=sin(a3);
-  a5=(a2*a4);
-  a5=(a1*a5);
-  a5=(-a5);
-  if (res[0]!=0) res[0][0]=a5;
-  a3=cos(a3);
-  a5=(a3*a2);
-  a1=(a1*a5);
-  a1=(-a1);
-  if (res[0]!=0) res[0][1]=a1;
-  a1=arg[1]? arg[1][0] : 0;
-  a4=(a4*a1);
-  a4=(a4*a0);
-  a4=(a2*a4);
-  a1=arg[1]? arg[1][1] : 0;
-  a3=(a3*a1);
-  a3=(a3*a0);
-  a2=(a2*a3);
-  a4=(a4+a2);
-  a4=(-a4);
-  if (res[0]!=0) res[0][2]=a4;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19;
+  a00=5.0000000000000000e-01;
+  a01=arg[2]? arg[2][0] : 0;
+  a02=arg[0]? arg[0][2] : 0;
+  a03=sin(a02);
+  a04=arg[1]? arg[1][0] : 0;
+  a05=(a03*a04);
+  a02=cos(a02);
+  a06=arg[1]? arg[1][1] : 0;
+  a07=(a02*a06);
+  a05=(a05+a07);
+  a07=arg[2]? arg[2][5] : 0;
+  a08=(a07*a02);
+  a09=(a03*a08);
+  a10=(a07*a03);
+  a11=(a02*a10);
+  a09=(a09-a11);
+  a11=arg[1]? arg[1][2] : 0;
+  a12=(a09*a11);
+  a05=(a05+a12);
+  a12=(a01*a05);
+  a12=(a00*a12);
+  a05=(a00*a05);
+  a05=(a01*a05);
+  a12=(a12+a05);
+  a05=(a02*a11);
+  a13=(a12*a05);
+  a14=(a04*a05);
+  a15=(a03*a11);
+  a16=(a06*a15);
+  a14=(a14-a16);
+  a16=(a08*a05);
+  a17=(a07*a15);
+  a18=(a03*a17);
+  a16=(a16-a18);
+  a07=(a07*a05);
+  a18=(a02*a07);
+  a19=(a10*a15);
+  a18=(a18-a19);
+  a16=(a16-a18);
+  a18=(a11*a16);
+  a14=(a14+a18);
+  a18=(a01*a14);
+  a18=(a00*a18);
+  a14=(a00*a14);
+  a14=(a01*a14);
+  a18=(a18+a14);
+  a14=(a03*a18);
+  a13=(a13+a14);
+  a14=(a10*a05);
+  a07=(a03*a07);
+  a14=(a14+a07);
+  a07=(a08*a15);
+  a17=(a02*a17);
+  a07=(a07+a17);
+  a14=(a14-a07);
+  a07=(a11*a14);
+  a17=(a04*a15);
+  a19=(a06*a05);
+  a17=(a17+a19);
+  a07=(a07-a17);
+  a17=(a01*a07);
+  a17=(a00*a17);
+  a07=(a00*a07);
+  a07=(a01*a07);
+  a17=(a17+a07);
+  a07=(a02*a17);
+  a04=(a02*a04);
+  a06=(a03*a06);
+  a04=(a04-a06);
+  a08=(a02*a08);
+  a10=(a03*a10);
+  a08=(a08+a10);
+  a11=(a08*a11);
+  a04=(a04+a11);
+  a11=(a01*a04);
+  a11=(a00*a11);
+  a00=(a00*a04);
+  a01=(a01*a00);
+  a11=(a11+a01);
+  a01=(a11*a15);
+  a07=(a07-a01);
+  a13=(a13+a07);
+  if (res[0]!=0) res[0][0]=a13;
+  a02=(a02*a18);
+  a15=(a12*a15);
+  a02=(a02-a15);
+  a05=(a11*a05);
+  a03=(a03*a17);
+  a05=(a05+a03);
+  a02=(a02-a05);
+  if (res[0]!=0) res[0][1]=a02;
+  a12=(a12*a16);
+  a09=(a09*a18);
+  a12=(a12+a09);
+  a11=(a11*a14);
+  a08=(a08*a17);
+  a11=(a11+a08);
+  a12=(a12+a11);
+  if (res[0]!=0) res[0][2]=a12;
   return 0;
 }
 

@@ -32,6 +32,7 @@ extern "C" {
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
+#define casadi_sq CASADI_PREFIX(sq)
 
 /* Symbol visibility in DLLs */
 #ifndef CASADI_SYMBOL_EXPORT
@@ -48,6 +49,8 @@ extern "C" {
   #endif
 #endif
 
+casadi_real casadi_sq(casadi_real x) { return x*x;}
+
 /* Configuration this file was compiled with */
 CASADI_SYMBOL_EXPORT void nominal_input_motor_casadi_version(int* major, int* minor, int* patch) {
   *major = 3;
@@ -62,23 +65,140 @@ static const casadi_int casadi_s1[3] = {2, 1, 1};
 
 /* nominal_input_motor:(p[14])->(u0[2]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1, a2, a3;
-  a0=arg[0]? arg[0][13] : 0;
-  a1=arg[0]? arg[0][7] : 0;
-  a0=(a0*a1);
-  a1=arg[0]? arg[0][3] : 0;
-  a0=(a0/a1);
-  a1=arg[0]? arg[0][9] : 0;
-  a0=(a0/a1);
-  a2=arg[0]? arg[0][8] : 0;
-  a3=arg[0]? arg[0][12] : 0;
-  a2=(a2*a3);
-  a3=arg[0]? arg[0][10] : 0;
-  a3=(a3*a1);
-  a2=(a2+a3);
-  a0=(a0*a2);
-  if (res[0]!=0) res[0][0]=a0;
-  if (res[0]!=0) res[0][1]=a0;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
+  a00=arg[0]? arg[0][0] : 0;
+  a01=8.3333333333333329e-02;
+  a01=(a01*a00);
+  a02=arg[0]? arg[0][1] : 0;
+  a02=casadi_sq(a02);
+  a03=arg[0]? arg[0][2] : 0;
+  a04=casadi_sq(a03);
+  a02=(a02+a04);
+  a01=(a01*a02);
+  a02=arg[0]? arg[0][5] : 0;
+  a04=5.0000000000000000e-01;
+  a05=(a04*a00);
+  a06=(2.*a02);
+  a05=(a05*a06);
+  a02=(a02*a05);
+  a01=(a01+a02);
+  a02=-5.0000000000000000e-01;
+  a02=(a02*a03);
+  a06=arg[0]? arg[0][13] : 0;
+  a07=casadi_sq(a06);
+  a08=arg[0]? arg[0][3] : 0;
+  a09=(a07/a08);
+  a10=arg[0]? arg[0][11] : 0;
+  a09=(a09*a10);
+  a04=(a04*a03);
+  a03=(a09*a04);
+  a03=(a03/a08);
+  a10=(a02*a03);
+  a03=(a04*a03);
+  a10=(a10-a03);
+  a01=(a01-a10);
+  a10=(a00*a01);
+  a03=casadi_sq(a05);
+  a10=(a10-a03);
+  a09=(a09/a08);
+  a03=(2.*a09);
+  a03=(a00+a03);
+  a01=(a03*a01);
+  a11=(a00*a01);
+  a12=(a03*a05);
+  a13=(a05*a12);
+  a11=(a11-a13);
+  a10=(a10/a11);
+  a13=arg[0]? arg[0][9] : 0;
+  a13=(a06*a13);
+  a14=arg[0]? arg[0][8] : 0;
+  a13=(a13/a14);
+  a14=(a13/a08);
+  a15=(a10*a14);
+  a16=(a04*a09);
+  a09=(a02*a09);
+  a16=(a16+a09);
+  a09=(a00*a16);
+  a09=(a09/a11);
+  a17=(a09*a14);
+  a00=(a00*a03);
+  a00=(a00/a11);
+  a18=(a02*a14);
+  a19=(a00*a18);
+  a19=(a17-a19);
+  a20=arg[0]? arg[0][4] : 0;
+  a21=(a00*a20);
+  a12=(a12/a11);
+  a21=(a21-a12);
+  a12=(a20*a19);
+  a16=(a05*a16);
+  a16=(a16/a11);
+  a22=(a16*a14);
+  a05=(a05*a03);
+  a05=(a05/a11);
+  a18=(a05*a18);
+  a18=(a22-a18);
+  a12=(a12-a18);
+  a01=(a01/a11);
+  a11=(a05*a20);
+  a01=(a01-a11);
+  a11=(a20*a21);
+  a01=(a01+a11);
+  a12=(a12/a01);
+  a12=(a21*a12);
+  a19=(a19-a12);
+  a12=(a15*a19);
+  a14=(a04*a14);
+  a11=(a00*a14);
+  a17=(a17-a11);
+  a11=(a20*a17);
+  a14=(a05*a14);
+  a22=(a22-a14);
+  a11=(a11-a22);
+  a11=(a11/a01);
+  a11=(a21*a11);
+  a17=(a17-a11);
+  a11=(a15*a17);
+  a12=(a12-a11);
+  a15=(a15/a12);
+  a11=arg[0]? arg[0][7] : 0;
+  a11=(a11/a08);
+  a06=(a11*a06);
+  a22=arg[0]? arg[0][10] : 0;
+  a06=(a06*a22);
+  a13=(a13*a06);
+  a07=(a07*a11);
+  a11=arg[0]? arg[0][12] : 0;
+  a07=(a07*a11);
+  a13=(a13+a07);
+  a13=(a13/a08);
+  a04=(a04*a13);
+  a02=(a02*a13);
+  a04=(a04+a02);
+  a00=(a00*a04);
+  a13=(2.*a13);
+  a09=(a09*a13);
+  a00=(a00-a09);
+  a20=(a20*a00);
+  a05=(a05*a04);
+  a16=(a16*a13);
+  a05=(a05-a16);
+  a20=(a20-a05);
+  a20=(a20/a01);
+  a21=(a21*a20);
+  a00=(a00-a21);
+  a15=(a15*a00);
+  a19=(a19/a12);
+  a10=(a10*a13);
+  a19=(a19*a10);
+  a19=(a15+a19);
+  if (res[0]!=0) res[0][0]=a19;
+  a17=(a17/a12);
+  a17=(a17*a10);
+  a17=(a17+a15);
+  a17=(-a17);
+  if (res[0]!=0) res[0][1]=a17;
   return 0;
 }
 

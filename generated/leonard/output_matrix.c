@@ -64,7 +64,7 @@ static const casadi_int casadi_s2[3] = {4, 5, 1};
 
 /* output_matrix:(p[14])->(H_gps[2x5],H_enc[4x5]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1, a2, a3, a4;
+  casadi_real a0, a1, a2, a3, a4, a5;
   a0=0.;
   if (res[0]!=0) res[0][0]=a0;
   if (res[0]!=0) res[0][1]=a0;
@@ -87,9 +87,9 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[1]!=0) res[1][4]=a0;
   if (res[1]!=0) res[1][5]=a0;
   a4=5.0000000000000000e-01;
+  a5=arg[0]? arg[0][2] : 0;
+  a4=(a4*a5);
   a4=(a4/a3);
-  a3=arg[0]? arg[0][2] : 0;
-  a4=(a4*a3);
   if (res[1]!=0) res[1][6]=a4;
   a4=(-a4);
   if (res[1]!=0) res[1][7]=a4;
