@@ -27,17 +27,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=24, help="random states for the cross-check (>= 20)")
     ap.add_argument("--force", action="store_true",
                     help="regenerate even when generated/<model> was made from the current derive/ sources")
+    ap.add_argument("--name", help="model name of a URDF file (default: the robot's name)")
+    ap.add_argument("--mimic", choices=["error", "independent"], default="error",
+                    help="URDF <mimic> joints: refuse them, or derive them as independent joints (Pinocchio's default)")
     args = ap.parse_args(argv)
     if args.samples < 20:
         ap.error("--samples must be at least 20")
+    urdfs = [m for m in args.models if m.endswith(".urdf")]
+    if args.name and len(urdfs) != 1:
+        ap.error("--name names the model of one URDF file")
     for name in args.models or available_models():
         t0 = time.perf_counter()
-        if not args.force and _current(args.out / name, name):
+        source = Path(name) if name.endswith(".urdf") else None
+        if source is not None and not source.is_file():
+            print(f"error: no URDF file {source}", file=sys.stderr)
+            return 1
+        if source is None and not args.force and _current(args.out / name, name):
             print(f"{name}: up to date with derive/ (use --force to regenerate)")
             continue
         try:
             t_build = time.perf_counter()
-            model = load_model(name)
+            if source is not None:
+                from . import urdf
+
+                model = urdf.load(source, name=args.name, mimic=args.mimic)
+                name = model.name
+            else:
+                model = load_model(name)
             t_build = time.perf_counter() - t_build
             d = derive(model, samples=args.samples)
             d.timings = {"model description": t_build, **d.timings}

@@ -301,12 +301,13 @@ def _output_functions(d: Derivation, sig, add) -> None:
 
 
 # ---------------------------------------------------------------------------------------
-def source_hashes(model_name: str) -> dict:
+def source_hashes(model_name: str, model_file: Path | None = None) -> dict:
     """Hashes of the model file and of the derive/ core (every .py outside derive/models/).
 
     Other models' files are left out, so adding a model does not make the others stale.
+    ``model_file`` is the description's own file when it is not ``derive/models/<name>.py`` (a URDF).
     """
-    src = DERIVE_DIR / "models" / f"{model_name}.py"
+    src = model_file if model_file is not None else DERIVE_DIR / "models" / f"{model_name}.py"
     model_src = src.read_bytes() if src.exists() else b""  # a model built in code (tests) has no file
     h = hashlib.sha256()
     for f in sorted(DERIVE_DIR.rglob("*.py")):
@@ -365,6 +366,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
            if md.holonomic_constraints else {}),
         "parameters": [{"name": p.name, "default": p.default, "unit": p.unit, "doc": p.doc} for p in md.parameters],
+        **({"joints": md.joint_info} if md.joint_info else {}),
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],
@@ -383,7 +385,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
                        for r in d.residuals],
         "c_header": f"{md.name}.h",
         "c_sources": c_sources,  # what lib<model>.so is built from (`make lib` stamps it with these hashes)
-        "sources": source_hashes(md.name),
+        "sources": source_hashes(md.name, md.source_file),
         "versions": {"casadi": ca.__version__, "sympy": sp.__version__},  # type: ignore[attr-defined]
     }
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -80,6 +81,10 @@ class Joint:
     child: str
     point: Point
     axis: Vector | None = None
+    kind: str = "revolute"  # or "prismatic": the child slides along ``axis`` (``point`` fixed in the child)
+
+
+JOINT_KINDS = ("revolute", "prismatic")
 
 
 @dataclass
@@ -247,6 +252,8 @@ class Model:
         self.partition: Partition | None = None
         self.voltage_limit: sp.Symbol | None = None
         self.crosscheck_parameters: list[dict] = []
+        self.joint_info: dict[str, dict] = {}  # joint -> type, limits, effort and velocity bounds (URDF)
+        self.source_file: Path | None = None  # the file the description was read from, when not derive/models/
 
     # ---- declaration helpers -------------------------------------------------------
     def parameter(self, name: str, default: float, unit: str, doc: str) -> sp.Symbol:
@@ -290,9 +297,20 @@ class Model:
         self.bodies.append(b)
         return b
 
-    def joint(self, name: str, parent: str, child: str, point: Point, axis: Vector | None = None) -> None:
-        """A revolute joint (planar pin about z without ``axis``); used by Newton-Euler."""
-        self.joints.append(Joint(name, parent, child, point, axis))
+    def joint(self, name: str, parent: str, child: str, point: Point, axis: Vector | None = None,
+              kind: str = "revolute") -> None:
+        """A joint between ``parent`` (a body or ``"ground"``) and ``child``; Newton-Euler takes its reactions.
+
+        ``kind="revolute"`` (default): ``point`` on the axis (a planar pin about z without ``axis``).
+        ``kind="prismatic"``: the child slides along ``axis``; ``point`` is a point of the child
+        where the reactions act (the force normal to the axis and the whole moment).
+        Joints also make the bodies a kinematic tree, for the recursive algorithms.
+        """
+        if kind not in JOINT_KINDS:
+            raise ModelError(f"model {self.name!r}: joint {name!r} of kind {kind!r}; kinds: {', '.join(JOINT_KINDS)}")
+        if kind == "prismatic" and axis is None:
+            raise ModelError(f"model {self.name!r}: prismatic joint {name!r} needs its axis")
+        self.joints.append(Joint(name, parent, child, point, axis, kind))
 
     def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
         """No velocity of ``body``'s material point at ``point`` along ``direction``.

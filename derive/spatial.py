@@ -425,6 +425,9 @@ def newton_euler(kin: Kinematics) -> Equations:
     for j in md.joints:
         rJ = kin.position(j.point)
         if planar:
+            if j.kind == "prismatic":
+                raise NotApplicable(f"model {md.name!r}: prismatic joint {j.name!r} in a planar model: planar "
+                                    "Newton-Euler takes pins only")
             R = ca.SX.sym(f"{j.name}_R", 2)
             force, moment = ca.vertcat(R, 0), None
             extra.append(R)
@@ -432,9 +435,13 @@ def newton_euler(kin: Kinematics) -> Equations:
             if j.axis is None:
                 raise NotApplicable(f"model {md.name!r}: joint {j.name!r} has no axis; a spatial model needs "
                                     "revolute joints with an axis")
-            R, Mj = ca.SX.sym(f"{j.name}_R", 3), ca.SX.sym(f"{j.name}_M", 2)
             e1, e2 = _normal_pair(kin, j)
-            force, moment = R, Mj[0] * e1 + Mj[1] * e2
+            if j.kind == "prismatic":  # free along the axis: the force normal to it and the whole moment
+                R, Mj = ca.SX.sym(f"{j.name}_R", 2), ca.SX.sym(f"{j.name}_M", 3)
+                force, moment = R[0] * e1 + R[1] * e2, Mj
+            else:
+                R, Mj = ca.SX.sym(f"{j.name}_R", 3), ca.SX.sym(f"{j.name}_M", 2)
+                force, moment = R, Mj[0] * e1 + Mj[1] * e2
             extra += [R, Mj]
         loads.append((j.child, rJ, force))
         loads.append((j.parent, rJ, -force))

@@ -76,8 +76,10 @@ MODEL_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 def _derive(args: argparse.Namespace) -> int:
     # a subprocess keeps SymPy and derive/ out of the runtime's interpreter
-    cmd = [sys.executable, "-m", "derive", *args.models, *(["--force"] if args.force else []),
-           *(["--out", str(args.out)] if args.out else [])]
+    models = [str(Path(m).resolve()) if m.endswith(".urdf") else m for m in args.models]  # derive runs in the repo
+    cmd = [sys.executable, "-m", "derive", *models, *(["--force"] if args.force else []),
+           *(["--out", str(args.out.resolve())] if args.out else []), *(["--name", args.name] if args.name else []),
+           *(["--mimic", args.mimic] if args.mimic else [])]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
     return subprocess.call(cmd, cwd=REPO, env=env)
 
@@ -151,9 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of that benchmark (e.g. --json FILE)")
     p.set_defaults(func=_bench)
     p = sub.add_parser("derive", help="derive, cross-check and emit models into generated/ (python -m derive)")
-    p.add_argument("models", nargs="*", metavar="MODEL", help="models of derive/models/ (default: all)")
+    p.add_argument("models", nargs="*", metavar="MODEL",
+                   help="models of derive/models/, or ROBOT.urdf files (default: all models)")
     p.add_argument("--force", action="store_true", help="regenerate even when generated/<model> is current")
     p.add_argument("--out", type=Path, default=None, help="output root (default: generated/)")
+    p.add_argument("--name", default=None, help="model name of a URDF file (default: the robot's name)")
+    p.add_argument("--mimic", choices=["error", "independent"], default=None,
+                   help="URDF <mimic> joints: refuse them (default), or derive them as independent joints")
     p.set_defaults(func=_derive)
     p = sub.add_parser("new", help="write a commented model skeleton into derive/models/NAME.py")
     p.add_argument("name", metavar="NAME", help="model name (lower case, digits, underscores)")
