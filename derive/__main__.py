@@ -66,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: model {name!r} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
             print(f"generated/ left unchanged for {name!r}", file=sys.stderr)
             return 1
+        for method, why in d.skipped.items():
+            print(f"{name}: warning: {method} skipped: {why}", file=sys.stderr)
         worst = max(r.residual for r in d.residuals)
         print(f"{name}: {len(d.residuals)} cross-checks, worst relative residual {worst:.1e}; "
               f"wrote {folder} in {time.perf_counter() - t0:.1f} s")

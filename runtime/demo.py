@@ -20,13 +20,24 @@ def summary(model: GeneratedModel) -> None:
           f"constraints {man['constraints']}")
     print("inputs: " + "; ".join(f"{k} {v}" for k, v in man["inputs"].items()))
     print(f"backend: {model.backend}; CasADi {man['versions']['casadi']}, SymPy {man['versions']['sympy']}")
+    print("methods run: " + ", ".join(man["methods"]))
+    for method, why in man.get("methods_skipped", {}).items():
+        print(f"method skipped: {method}: {why}")
+    tree = man.get("kinematic_tree")
+    if tree is not None:
+        if tree["modes"]:
+            print(f"kinematic tree: {tree['bodies']} bodies, depth {tree['depth']} (recursive algorithms, "
+                  f"modes {', '.join(tree['modes'])})")
+        for mode, why in tree["skipped"].items():
+            print(f"recursive algorithms skipped ({mode}): {why}")
     for f in man["functions"]:
         ins = ", ".join(i["name"] for i in f["inputs"])
         outs = ", ".join(f"{o['name']}{tuple(o['shape'])}" for o in f["outputs"])
-        print(f"  {f['name']}({ins}) -> {outs}")
+        route = f"  [{f['route']}]" if "route" in f else ""
+        print(f"  {f['name']}({ins}) -> {outs}{route}")
     section("cross-check (relative residual bound over random states and parameter sets)")
     for c in man["crosscheck"]:
-        print(f"  {c['mode']:7s} {c['pair']:26s} {c['quantity']:30s} < {c['residual_below']}")
+        print(f"  {c['mode']:7s} {c['pair']:32s} {c['quantity']:30s} < {c['residual_below']}")
 
 
 def main(out: Path | str = Path("reports") / "demo") -> None:

@@ -91,3 +91,29 @@ def test_study_options_reach_only_the_studies_that_declare_them(tmp_path):
     res = run("-m", "runtime", "report", "homer", "--only", "robustness", "--runs", "31", "--out", str(tmp_path))
     assert res.returncode == 2 and "--runs 31: the robustness table has 30 combinations" in res.stderr
     assert not (tmp_path / "report.json").exists()
+
+
+def test_info_says_which_methods_ran_and_which_route_each_function_takes(tmp_path, capsys):
+    """A model whose Newton-Euler lacks its joints: the summary names the skipped method and why."""
+    from sympy.physics.mechanics import inertia
+
+    from derive.emit import write
+    from derive.model import Model
+    from derive.pipeline import derive
+    from runtime.demo import summary
+
+    md = Model("spinner")
+    a, b = md.coordinates("a b")
+    N, O = md.inertial_frame("N")
+    A = N.orientnew("A", "Axis", [a, N.z])
+    B = A.orientnew("B", "Axis", [b, A.x])
+    md.body("disc", O, B, md.parameter("m", 2.0, "kg", "mass"), inertia_dyadic=inertia(B, 0.2, 0.1, 0.3))
+    (tau,) = md.input("tau")
+    md.torque(tau * B.x, "disc")
+    write(derive(md, samples=20), tmp_path)
+    summary(runtime.load("spinner", root=tmp_path))
+    out = capsys.readouterr().out
+    assert "methods run: kane, lagrange" in out
+    assert "method skipped: newton_euler: model 'spinner': Newton-Euler has" in out
+    assert "kinematic tree: 1 bodies, depth 1" in out  # one body on a two-coordinate joint to the ground
+    assert "forward_dynamics(q, qd, u, p) -> qdd(2, 1)  [articulated_body]" in out
