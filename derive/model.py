@@ -312,6 +312,55 @@ class Model:
             raise ModelError(f"model {self.name!r}: prismatic joint {name!r} needs its axis")
         self.joints.append(Joint(name, parent, child, point, axis, kind))
 
+    def revolute(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
+                 coordinate: sp.Function, actuated: bool = True) -> ReferenceFrame:
+        """A revolute joint, declared once: kinematics, reactions and actuator.
+
+        The child's frame is ``frame`` (fixed in ``parent``, a body or ``"ground"``) turned by
+        ``coordinate`` about ``axis`` (a vector of ``frame``) through ``point`` (fixed in the
+        parent). The joint carries Newton-Euler's reactions (the force and the moment normal to
+        the axis) and makes the bodies a kinematic tree; ``actuated`` declares its effort input
+        ``tau_<name>``: a torque about the axis on the child and its reaction on the parent.
+
+        Returns
+        -------
+        ReferenceFrame
+            The child's frame (named after the child); declare the child body in it.
+        """
+        child_frame = frame.orientnew(child, "Axis", [coordinate, axis])
+        self.joint(name, parent, child, point, axis=axis)
+        if actuated:
+            (tau,) = self.input(f"tau_{name}")
+            self.torque(tau * axis, child)
+            if parent != GROUND:
+                self.torque(-tau * axis, parent)
+        return child_frame
+
+    def prismatic(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
+                  coordinate: sp.Function, actuated: bool = True) -> tuple[ReferenceFrame, Point]:
+        """A prismatic joint, declared once: the child slides by ``coordinate`` along ``axis``.
+
+        The child's frame is ``frame`` (fixed in ``parent``) and its origin ``point`` (fixed in the
+        parent) moved by ``coordinate * axis``. The joint carries Newton-Euler's reactions (the
+        force normal to the axis and the whole moment, at the child's origin); ``actuated``
+        declares its effort input ``tau_<name>``, a force along the axis on the child and its
+        reaction on the parent.
+
+        Returns
+        -------
+        (ReferenceFrame, Point)
+            The child's frame and origin; declare the child body relative to them.
+        """
+        child_frame = frame.orientnew(child, "Axis", [0, frame.z])  # parallel to the joint frame
+        origin = point.locatenew(child, coordinate * axis)
+        self.joint(name, parent, child, origin, axis=axis, kind="prismatic")
+        if actuated:
+            (tau,) = self.input(f"tau_{name}")
+            self.force(origin, tau * axis, child)
+            if parent != GROUND:
+                self.force(origin, -tau * axis, parent)
+        return child_frame, origin
+
     def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
         """No velocity of ``body``'s material point at ``point`` along ``direction``.
 

@@ -102,7 +102,6 @@ class _Builder:
         self.g = self.md.parameter("g", 9.81, "m/s^2", "gravity (along -z of the root frame)")
         names = [_identifier(j.name) for j in self.movable]
         self.q = dict(zip((j.name for j in self.movable), self.md.coordinates(" ".join(names)))) if names else {}
-        self.u = dict(zip((j.name for j in self.movable), self.md.input(" ".join(f"tau_{n}" for n in names))))
         N, O = self.md.inertial_frame("N")
         self.md.gravity(-self.g * N.z)
         # per link: its frame, its origin point, the body that carries it (GROUND for the base)
@@ -161,25 +160,16 @@ class _Builder:
         axis = _snap(np.asarray(j.axis if j.axis is not None else [1.0, 0.0, 0.0], dtype=float))
         axis = axis / np.linalg.norm(axis)
         a = _vector(axis, jf)
-        qi, ui, parent_body = self.q[j.name], self.u[j.name], self.carrier[j.parent]
+        qi, parent_body = self.q[j.name], self.carrier[j.parent]
         if j.type == "revolute":
-            child_frame = jf.orientnew(j.child, "Axis", [qi, a])
+            child_frame = self.md.revolute(_identifier(j.name), parent_body, j.child, jf, jp, a, qi)
             child_origin = jp
-            self.md.torque(ui * a, j.child)
-            if parent_body != GROUND:
-                self.md.torque(-ui * a, parent_body)
-        else:  # prismatic: the child's origin slides along the axis
-            child_frame = jf if jf is not parent_frame else jf.orientnew(j.child, "Axis", [0, jf.z])
-            child_origin = jp.locatenew(j.child, qi * a)
-            self.md.force(child_origin, ui * a, j.child)
-            if parent_body != GROUND:
-                self.md.force(child_origin, -ui * a, parent_body)
+        else:
+            child_frame, child_origin = self.md.prismatic(_identifier(j.name), parent_body, j.child, jf, jp, a, qi)
         self.frame[j.child], self.origin[j.child], self.carrier[j.child] = child_frame, child_origin, j.child
         self.pose[j.child] = (np.eye(3), np.zeros(3))
         self.merged[j.child] = []
         self._merge(j.child, j.child)
-        self.md.joint(j.name, parent_body, j.child, child_origin, axis=a,
-                      **({"kind": "prismatic"} if j.type == "prismatic" else {}))
 
     def _merge(self, body: str, link: str) -> None:
         if body == GROUND:
