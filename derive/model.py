@@ -107,8 +107,10 @@ class Holonomic:
 
     Its velocity row is the gradient of ``expr``; its acceleration row is derived. When the
     constraint stands for a contact, ``reaction`` = (point, direction, body) is the force it
-    exerts (Newton-Euler needs it; the gradient row must equal ``direction . v_material``,
-    which the cross-check proves).
+    exerts; a loop closure between two bodies adds (other_point, other_body), where the opposite
+    force acts (see :meth:`Model.loop`). Newton-Euler needs it; the gradient row must equal
+    ``direction . v_material`` (the difference of the two points' for a loop), which the
+    cross-check proves.
     """
 
     name: str
@@ -384,6 +386,24 @@ class Model:
         body) names the force the constraint exerts, for Newton-Euler.
         """
         self.holonomic_constraints.append(Holonomic(name, sp.sympify(expr), dependent, reaction))
+
+    def loop(self, name: str, point: Point, body: str, other_point: Point, other_body: str,
+             dependent: list) -> None:
+        """Close a kinematic loop: ``point`` of ``body`` and ``other_point`` of ``other_body`` coincide.
+
+        One holonomic constraint per inertial axis along which the two positions can differ (a
+        planar loop gives two), each fixing one coordinate of ``dependent`` (in that order); the
+        multipliers are the force on ``body`` along the axes (the opposite force acts on
+        ``other_body``), and the kinematic tree stays open, so the recursive algorithms apply.
+        """
+        N, O = self.inertial, self.origin
+        gap = point.pos_from(O) - other_point.pos_from(O)
+        rows = [(axis, e) for axis, e in zip("xyz", (N.x, N.y, N.z)) if not _vanishes(gap.dot(e))]
+        if len(rows) != len(dependent):
+            raise ModelError(f"model {self.name!r}: loop {name!r} closes {len(rows)} position components "
+                             f"({', '.join(a for a, _ in rows)}) but names {len(dependent)} dependent coordinates")
+        for (axis, e), q in zip(rows, dependent):
+            self.holonomic(f"{name}_{axis}", gap.dot(e), q, reaction=(point, e, body, other_point, other_body))
 
     def support(self, name: str, point: Point, direction: Vector, body: str) -> None:
         """A contact the coordinates enforce; Newton-Euler takes its reaction as an unknown."""

@@ -418,8 +418,11 @@ def newton_euler(kin: Kinematics) -> Equations:
         if h.reaction is None:
             raise NotApplicable(f"model {md.name!r}: holonomic constraint {h.name!r} declares no reaction "
                                 "(point, direction, body), so Newton-Euler cannot place its force")
-        point, direction, body = h.reaction
-        loads.append((body, kin.position(point), lam[k] * kin.low.vector(direction)))
+        point, direction, body, *other = h.reaction
+        force = lam[k] * kin.low.vector(direction)
+        loads.append((body, kin.position(point), force))
+        if other:  # a loop closure: the opposite force on the other body
+            loads.append((other[1], kin.position(other[0]), -force))
         k += 1
     extra = []
     for j in md.joints:

@@ -68,3 +68,66 @@ def test_a_prismatic_joint_needs_its_axis():
         md.joint("slide", GROUND, "body", None, kind="prismatic")  # type: ignore[arg-type]
     with pytest.raises(ModelError, match="joint 'screw' of kind 'helical'"):
         md.joint("screw", GROUND, "body", None, kind="helical")  # type: ignore[arg-type]
+
+
+def four_bar() -> Model:
+    """A parallelogram four-bar under gravity (-y): crank and rocker of length L on ground pivots D
+    apart, the coupler of length D; the loop closes where the coupler meets the rocker."""
+    from derive.model import T
+
+    md = Model("four_bar")
+    L, D = md.parameter("L", 0.4, "m", "crank and rocker length"), md.parameter("D", 0.9, "m", "coupler length")
+    m, mc = md.parameter("m", 1.2, "kg", "crank and rocker mass"), md.parameter("mc", 2.5, "kg", "coupler mass")
+    g = md.parameter("g", 9.81, "m/s^2", "gravity")
+    crank, coupler, rocker = md.coordinates("crank coupler rocker")
+    md.independent_speeds = [crank.diff(T)]
+    N, O = md.inertial_frame("N")
+    md.gravity(-g * N.y)
+
+    def rod(name, frame, pivot, mass, length):
+        md.body(name, pivot.locatenew(f"G_{name}", length / 2 * frame.x), frame, mass,
+                inertia_dyadic=inertia(frame, 1e-4, mass * length**2 / 12, mass * length**2 / 12))
+
+    C = md.revolute("crank", GROUND, "crank", N, O, N.z, crank)
+    tip = O.locatenew("P1", L * C.x)
+    K = md.revolute("coupler", "crank", "coupler", C, tip, C.z, coupler, actuated=False)
+    Q = O.locatenew("Q", D * N.x)
+    R = md.revolute("rocker", GROUND, "rocker", N, Q, N.z, rocker, actuated=False)
+    rod("crank", C, O, m, L)
+    rod("coupler", K, tip, mc, D)
+    rod("rocker", R, Q, m, L)
+    md.loop("close", tip.locatenew("P2", D * K.x), "coupler", Q.locatenew("P3", L * R.x), "rocker",
+            dependent=[coupler, rocker])
+    return md
+
+
+def test_four_bar_loop_equals_its_closed_form():
+    """On the parallelogram branch the coupler translates: (2 m L^2 / 3 + mc L^2) crank'' =
+    tau - g L cos(crank) (m + mc), and the loop's multipliers come from the tree's Schur complement."""
+    md = four_bar()
+    assert [h.name for h in md.holonomic_constraints] == ["close_x", "close_y"]  # z cannot open: planar
+    d = derive(md, samples=20)
+    assert not d.skipped and set(d.trees) == {"torque"}
+    f = {e.function.name(): (e.function, e.route) for e in build_functions(d)}
+    p = [0.4, 0.9, 1.2, 2.5, 9.81]
+    L, m, mc, g = 0.4, 1.2, 2.5, 9.81
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        th, w, tau = rng.uniform(-1.2, 1.2), rng.normal(), rng.normal(scale=5)
+        q, qd = [th, -th, th], [w, -w, w]
+        qdd = np.asarray(f["forward_dynamics"][0](q, qd, [tau], p)).ravel()
+        expected = (tau - g * L * np.cos(th) * (m + mc)) / (L**2 * (2 * m / 3 + mc))
+        np.testing.assert_allclose(qdd, [expected, -expected, expected], rtol=1e-12, atol=1e-12)
+        assert np.all(np.isfinite(np.asarray(f["multipliers"][0](q, qd, [tau], p))))
+    worst = {(r.pair, r.quantity): r.residual for r in d.residuals}
+    assert worst[("articulated_body~lagrange", "lambda")] < 1e-10
+    assert worst[("lagrange~newton_euler", "lambda")] < 1e-10
+
+
+def test_a_loop_names_one_dependent_coordinate_per_closed_component():
+    md = four_bar()
+    md.holonomic_constraints.clear()
+    N, O = md.inertial, md.origin
+    a, b = O.locatenew("A", 0 * N.x), O.locatenew("B", md.q[0] * N.y)
+    with pytest.raises(ModelError, match="loop 'gap' closes 1 position components \\(y\\) but names 2"):
+        md.loop("gap", a, "crank", b, "rocker", dependent=md.q[1:])
