@@ -27,7 +27,7 @@ depend on (a revolute joint's ``S`` is a constant axis).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -104,7 +104,6 @@ class Link:
     cJ: ca.SX | None  # 6x1 velocity product S' qd of the joint (None when S is constant)
     inertia: RigidInertia  # about the child origin, child components
     fext: ca.SX | None  # 6x1 spatial force of the mode's loads on the body, child components (None: no load)
-    children: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -439,9 +438,6 @@ def build(model: Model, sig, mode: str) -> Tree:
     missing = [str(model.q[k].func) for k in range(n) if k not in owner]
     if missing:
         raise NotATree(f"coordinates {missing} move no body relative to its parent")
-    for i, lk in enumerate(links):
-        if lk.parent >= 0:
-            links[lk.parent].children.append(i)
     g = low.vector(model.gravity_field) if model.gravity_field is not None else None
     return Tree(links, n, g, q, qd, depth=_depth(links))
 
