@@ -473,7 +473,8 @@ def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) 
         same = True
         for _ in range(3):
             qv = rng.uniform(-3, 3, q.shape[0])
-            pv = base * rng.uniform(0.7, 1.3, base.shape)
+            # as the cross-check's samples: non-zero parameters scaled, zero ones (offsets) drawn
+            pv = np.where(base != 0, base * rng.uniform(0.7, 1.3, base.shape), rng.uniform(-0.5, 0.5, base.shape))
             q2 = qv.copy()
             q2[k] = rng.uniform(-3, 3)
             s1, s2 = np.asarray(f(qv, pv)), np.asarray(f(q2, pv))
