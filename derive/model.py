@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -80,6 +81,10 @@ class Joint:
     child: str
     point: Point
     axis: Vector | None = None
+    kind: str = "revolute"  # or "prismatic": the child slides along ``axis`` (``point`` fixed in the child)
+
+
+JOINT_KINDS = ("revolute", "prismatic")
 
 
 @dataclass
@@ -102,8 +107,10 @@ class Holonomic:
 
     Its velocity row is the gradient of ``expr``; its acceleration row is derived. When the
     constraint stands for a contact, ``reaction`` = (point, direction, body) is the force it
-    exerts (Newton-Euler needs it; the gradient row must equal ``direction . v_material``,
-    which the cross-check proves).
+    exerts; a loop closure between two bodies adds (other_point, other_body), where the opposite
+    force acts (see :meth:`Model.loop`). Newton-Euler needs it; the gradient row must equal
+    ``direction . v_material`` (the difference of the two points' for a loop), which the
+    cross-check proves.
     """
 
     name: str
@@ -247,6 +254,8 @@ class Model:
         self.partition: Partition | None = None
         self.voltage_limit: sp.Symbol | None = None
         self.crosscheck_parameters: list[dict] = []
+        self.joint_info: dict[str, dict] = {}  # joint -> type, limits, effort and velocity bounds (URDF)
+        self.source_file: Path | None = None  # the file the description was read from, when not derive/models/
 
     # ---- declaration helpers -------------------------------------------------------
     def parameter(self, name: str, default: float, unit: str, doc: str) -> sp.Symbol:
@@ -290,9 +299,69 @@ class Model:
         self.bodies.append(b)
         return b
 
-    def joint(self, name: str, parent: str, child: str, point: Point, axis: Vector | None = None) -> None:
-        """A revolute joint (planar pin about z without ``axis``); used by Newton-Euler."""
-        self.joints.append(Joint(name, parent, child, point, axis))
+    def joint(self, name: str, parent: str, child: str, point: Point, axis: Vector | None = None,
+              kind: str = "revolute") -> None:
+        """A joint between ``parent`` (a body or ``"ground"``) and ``child``; Newton-Euler takes its reactions.
+
+        ``kind="revolute"`` (default): ``point`` on the axis (a planar pin about z without ``axis``).
+        ``kind="prismatic"``: the child slides along ``axis``; ``point`` is a point of the child
+        where the reactions act (the force normal to the axis and the whole moment).
+        Joints also make the bodies a kinematic tree, for the recursive algorithms.
+        """
+        if kind not in JOINT_KINDS:
+            raise ModelError(f"model {self.name!r}: joint {name!r} of kind {kind!r}; kinds: {', '.join(JOINT_KINDS)}")
+        if kind == "prismatic" and axis is None:
+            raise ModelError(f"model {self.name!r}: prismatic joint {name!r} needs its axis")
+        self.joints.append(Joint(name, parent, child, point, axis, kind))
+
+    def revolute(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
+                 coordinate: sp.Function, actuated: bool = True) -> ReferenceFrame:
+        """A revolute joint, declared once: kinematics, reactions and actuator.
+
+        The child's frame is ``frame`` (fixed in ``parent``, a body or ``"ground"``) turned by
+        ``coordinate`` about ``axis`` (a vector of ``frame``) through ``point`` (fixed in the
+        parent). The joint carries Newton-Euler's reactions (the force and the moment normal to
+        the axis) and makes the bodies a kinematic tree; ``actuated`` declares its effort input
+        ``tau_<name>``: a torque about the axis on the child and its reaction on the parent.
+
+        Returns
+        -------
+        ReferenceFrame
+            The child's frame (named after the child); declare the child body in it.
+        """
+        child_frame = frame.orientnew(child, "Axis", [coordinate, axis])
+        self.joint(name, parent, child, point, axis=axis)
+        if actuated:
+            (tau,) = self.input(f"tau_{name}")
+            self.torque(tau * axis, child)
+            if parent != GROUND:
+                self.torque(-tau * axis, parent)
+        return child_frame
+
+    def prismatic(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
+                  coordinate: sp.Function, actuated: bool = True) -> tuple[ReferenceFrame, Point]:
+        """A prismatic joint, declared once: the child slides by ``coordinate`` along ``axis``.
+
+        The child's frame is ``frame`` (fixed in ``parent``) and its origin ``point`` (fixed in the
+        parent) moved by ``coordinate * axis``. The joint carries Newton-Euler's reactions (the
+        force normal to the axis and the whole moment, at the child's origin); ``actuated``
+        declares its effort input ``tau_<name>``, a force along the axis on the child and its
+        reaction on the parent.
+
+        Returns
+        -------
+        (ReferenceFrame, Point)
+            The child's frame and origin; declare the child body relative to them.
+        """
+        child_frame = frame.orientnew(child, "Axis", [0, frame.z])  # parallel to the joint frame
+        origin = point.locatenew(child, coordinate * axis)
+        self.joint(name, parent, child, origin, axis=axis, kind="prismatic")
+        if actuated:
+            (tau,) = self.input(f"tau_{name}")
+            self.force(origin, tau * axis, child)
+            if parent != GROUND:
+                self.force(origin, -tau * axis, parent)
+        return child_frame, origin
 
     def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
         """No velocity of ``body``'s material point at ``point`` along ``direction``.
@@ -317,6 +386,24 @@ class Model:
         body) names the force the constraint exerts, for Newton-Euler.
         """
         self.holonomic_constraints.append(Holonomic(name, sp.sympify(expr), dependent, reaction))
+
+    def loop(self, name: str, point: Point, body: str, other_point: Point, other_body: str,
+             dependent: list) -> None:
+        """Close a kinematic loop: ``point`` of ``body`` and ``other_point`` of ``other_body`` coincide.
+
+        One holonomic constraint per inertial axis along which the two positions can differ (a
+        planar loop gives two), each fixing one coordinate of ``dependent`` (in that order); the
+        multipliers are the force on ``body`` along the axes (the opposite force acts on
+        ``other_body``), and the kinematic tree stays open, so the recursive algorithms apply.
+        """
+        N, O = self.inertial, self.origin
+        gap = point.pos_from(O) - other_point.pos_from(O)
+        rows = [(axis, e) for axis, e in zip("xyz", (N.x, N.y, N.z)) if not _vanishes(gap.dot(e))]
+        if len(rows) != len(dependent):
+            raise ModelError(f"model {self.name!r}: loop {name!r} closes {len(rows)} position components "
+                             f"({', '.join(a for a, _ in rows)}) but names {len(dependent)} dependent coordinates")
+        for (axis, e), q in zip(rows, dependent):
+            self.holonomic(f"{name}_{axis}", gap.dot(e), q, reaction=(point, e, body, other_point, other_body))
 
     def support(self, name: str, point: Point, direction: Vector, body: str) -> None:
         """A contact the coordinates enforce; Newton-Euler takes its reaction as an unknown."""

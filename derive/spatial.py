@@ -418,13 +418,19 @@ def newton_euler(kin: Kinematics) -> Equations:
         if h.reaction is None:
             raise NotApplicable(f"model {md.name!r}: holonomic constraint {h.name!r} declares no reaction "
                                 "(point, direction, body), so Newton-Euler cannot place its force")
-        point, direction, body = h.reaction
-        loads.append((body, kin.position(point), lam[k] * kin.low.vector(direction)))
+        point, direction, body, *other = h.reaction
+        force = lam[k] * kin.low.vector(direction)
+        loads.append((body, kin.position(point), force))
+        if other:  # a loop closure: the opposite force on the other body
+            loads.append((other[1], kin.position(other[0]), -force))
         k += 1
     extra = []
     for j in md.joints:
         rJ = kin.position(j.point)
         if planar:
+            if j.kind == "prismatic":
+                raise NotApplicable(f"model {md.name!r}: prismatic joint {j.name!r} in a planar model: planar "
+                                    "Newton-Euler takes pins only")
             R = ca.SX.sym(f"{j.name}_R", 2)
             force, moment = ca.vertcat(R, 0), None
             extra.append(R)
@@ -432,9 +438,13 @@ def newton_euler(kin: Kinematics) -> Equations:
             if j.axis is None:
                 raise NotApplicable(f"model {md.name!r}: joint {j.name!r} has no axis; a spatial model needs "
                                     "revolute joints with an axis")
-            R, Mj = ca.SX.sym(f"{j.name}_R", 3), ca.SX.sym(f"{j.name}_M", 2)
             e1, e2 = _normal_pair(kin, j)
-            force, moment = R, Mj[0] * e1 + Mj[1] * e2
+            if j.kind == "prismatic":  # free along the axis: the force normal to it and the whole moment
+                R, Mj = ca.SX.sym(f"{j.name}_R", 2), ca.SX.sym(f"{j.name}_M", 3)
+                force, moment = R[0] * e1 + R[1] * e2, Mj
+            else:
+                R, Mj = ca.SX.sym(f"{j.name}_R", 3), ca.SX.sym(f"{j.name}_M", 2)
+                force, moment = R, Mj[0] * e1 + Mj[1] * e2
             extra += [R, Mj]
         loads.append((j.child, rJ, force))
         loads.append((j.parent, rJ, -force))

@@ -27,7 +27,7 @@ depend on (a revolute joint's ``S`` is a constant axis).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -104,7 +104,6 @@ class Link:
     cJ: ca.SX | None  # 6x1 velocity product S' qd of the joint (None when S is constant)
     inertia: RigidInertia  # about the child origin, child components
     fext: ca.SX | None  # 6x1 spatial force of the mode's loads on the body, child components (None: no load)
-    children: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -439,9 +438,6 @@ def build(model: Model, sig, mode: str) -> Tree:
     missing = [str(model.q[k].func) for k in range(n) if k not in owner]
     if missing:
         raise NotATree(f"coordinates {missing} move no body relative to its parent")
-    for i, lk in enumerate(links):
-        if lk.parent >= 0:
-            links[lk.parent].children.append(i)
     g = low.vector(model.gravity_field) if model.gravity_field is not None else None
     return Tree(links, n, g, q, qd, depth=_depth(links))
 
@@ -477,7 +473,8 @@ def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) 
         same = True
         for _ in range(3):
             qv = rng.uniform(-3, 3, q.shape[0])
-            pv = base * rng.uniform(0.7, 1.3, base.shape)
+            # as the cross-check's samples: non-zero parameters scaled, zero ones (offsets) drawn
+            pv = np.where(base != 0, base * rng.uniform(0.7, 1.3, base.shape), rng.uniform(-0.5, 0.5, base.shape))
             q2 = qv.copy()
             q2[k] = rng.uniform(-3, 3)
             s1, s2 = np.asarray(f(qv, pv)), np.asarray(f(q2, pv))
