@@ -18,7 +18,7 @@ from pathlib import Path
 import casadi as ca
 import sympy as sp
 
-from . import laws, partition
+from . import domains, laws, partition
 from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
@@ -138,6 +138,9 @@ def build_functions(d: Derivation) -> list[Emitted]:
         groups = list(lin.outputs)
         mats = _as_sx(sig, [lin.outputs[k] for k in groups])
         add("output_matrix", [("p", p)], list(zip(groups, mats)), "Linearized output matrices per sensor set.")
+    dom, _, _ = domains.build(md, p)
+    out.append(Emitted(dom, "Parameter domains: inside = 1 when every margin holds (>= 0, > 0 where strict: "
+                            "parameter bounds, body masses, physical inertias); the bodies' inertias side by side."))
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]
@@ -300,7 +303,8 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sha: str) -> dict:
            if md.partition is not None else {}),
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
            if md.holonomic_constraints else {}),
-        "parameters": [{"name": p.name, "default": p.default, "unit": p.unit, "doc": p.doc} for p in md.parameters],
+        "parameters": [domains.parameter_entry(p) for p in md.parameters],
+        "parameter_domain": domains.manifest_entry(*domains.build(md, ca.SX.sym("p", len(md.parameters)))[1:]),
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],
                        "outputs": [sig(e.function, i, True) for i in range(e.function.n_out())],

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import sympy as sp
@@ -36,14 +36,40 @@ class ModelError(ValueError):
     """A model description is invalid; the message names the model and what is wrong."""
 
 
+DOMAINS = {"real": sp.Reals, "positive": sp.Interval.open(0, sp.oo), "nonnegative": sp.Interval(0, sp.oo)}
+DomainLike: TypeAlias = "str | sp.Set | tuple"
+
+
+def as_domain(spec: DomainLike) -> sp.Set:
+    """A parameter domain: ``"real"``, ``"positive"``, ``"nonnegative"``, a closed interval
+    ``(lo, hi)`` or any ``sympy.Interval`` (``sympy.Interval.Lopen(0, 1)``, ...)."""
+    if isinstance(spec, str):
+        if spec not in DOMAINS:
+            raise ModelError(f"parameter domain {spec!r} is not one of {', '.join(DOMAINS)} (or an interval)")
+        return DOMAINS[spec]
+    dom = sp.Interval(*spec) if isinstance(spec, tuple) else spec
+    if dom != sp.Reals and not isinstance(dom, sp.Interval):
+        raise ModelError(f"parameter domain {spec!r} must be an interval of the reals")
+    return dom
+
+
+def domain_text(dom: sp.Set) -> str:
+    """Interval notation: ``(0, inf)``, ``[0, 1]``, ``(-inf, inf)``."""
+    if dom == sp.Reals:
+        return "(-inf, inf)"
+    end = lambda v: "inf" if v == sp.oo else "-inf" if v == -sp.oo else f"{float(v):g}"  # noqa: E731
+    return f"{'(' if dom.left_open else '['}{end(dom.left)}, {end(dom.right)}{')' if dom.right_open else ']'}"
+
+
 @dataclass(frozen=True)
 class Parameter:
-    """A named constant of the model (SI units)."""
+    """A named constant of the model (SI units) and the interval its values must lie in."""
 
     symbol: sp.Symbol
     default: float
     unit: str
     doc: str
+    domain: sp.Set = sp.Reals
 
     @property
     def name(self) -> str:
@@ -249,12 +275,20 @@ class Model:
         self.crosscheck_parameters: list[dict] = []
 
     # ---- declaration helpers -------------------------------------------------------
-    def parameter(self, name: str, default: float, unit: str, doc: str) -> sp.Symbol:
-        """Declare a parameter; returns its (real) symbol."""
+    def parameter(self, name: str, default: float, unit: str, doc: str, domain: DomainLike = "real") -> sp.Symbol:
+        """Declare a parameter; returns its (real) symbol.
+
+        ``domain`` (see :func:`as_domain`) is where its values may lie: the default is checked
+        when the model is validated, every override when the runtime calls a function.
+        """
         if any(p.name == name for p in self.parameters):
             raise ModelError(f"model {self.name!r}: parameter {name!r} declared twice")
+        try:
+            dom = as_domain(domain)
+        except ModelError as exc:
+            raise ModelError(f"model {self.name!r}: parameter {name!r}: {exc}") from None
         sym = sp.Symbol(name, real=True)
-        self.parameters.append(Parameter(sym, float(default), unit, doc))
+        self.parameters.append(Parameter(sym, float(default), unit, doc, dom))
         return sym
 
     def coordinates(self, names: str) -> list:
@@ -471,6 +505,13 @@ class Model:
             return sp.zeros(0, len(self.q))
         return sp.Matrix(exprs).jacobian(self.qd)
 
+    def inertia_matrix(self, b: Body) -> sp.Matrix | None:
+        """The central inertia of ``b`` in its own frame (None when it depends on the coordinates)."""
+        I = b.inertia.to_matrix(b.frame)
+        if I.atoms(AppliedUndef) or I.has(T):
+            return None
+        return I
+
     # ---- validation ----------------------------------------------------------------
     def validate(self) -> None:
         """Raise :class:`ModelError` for descriptions that cannot be derived."""
@@ -490,6 +531,9 @@ class Model:
         for p in self.parameters:
             if not sp.Float(p.default).is_finite:
                 raise ModelError(f"{where}: parameter {p.name!r} default {p.default} is not finite")
+            if not p.domain.contains(sp.Float(p.default)):
+                raise ModelError(f"{where}: parameter {p.name!r} default {p.default:g} {p.unit} lies outside its "
+                                 f"domain {domain_text(p.domain)}")
         for b in self.bodies:
             mass = float(sp.sympify(b.mass).subs(self.defaults))
             if not mass > 0:
@@ -517,15 +561,16 @@ class Model:
                 raise ModelError(f"{where}: holonomic constraint {h.name!r} must be a position equation f(q) = 0 "
                                  "(no speeds, no explicit time)")
         for b in self.bodies:
-            try:
-                I = np.array(b.inertia.to_matrix(b.frame).subs(self.defaults).evalf(), dtype=float)
-            except (TypeError, ValueError):
+            I = self.inertia_matrix(b)
+            if I is None:
                 continue  # the inertia depends on the coordinates; the mass-matrix check catches trouble
-            eig = sorted(np.linalg.eigvalsh((I + I.T) / 2))
-            if eig and eig[0] < 0:
-                raise ModelError(f"{where}: the inertia of body {b.name!r} is not positive semi-definite at the "
-                                 f"default parameters (principal moments {', '.join(f'{e:.4g}' for e in eig)}); "
-                                 "check the products of inertia and their sign convention (tensor entries)")
+            moments = physical_inertia_violation(np.array(I.subs(self.defaults).evalf(), dtype=float),
+                                                 planar=is_planar_inertia(I))
+            if moments is not None:
+                raise ModelError(f"{where}: the inertia of body {b.name!r} is not physical at the default parameters "
+                                 f"(principal moments {', '.join(f'{e:.4g}' for e in moments)}: each must be >= 0 and "
+                                 "at most the sum of the other two); check the moments, the products of inertia and "
+                                 "their sign convention (tensor entries)")
         for disc in self.discs:
             frame = self.body_named(disc.body).frame
             drift = disc.axis.dt(frame).to_matrix(frame)
@@ -599,6 +644,31 @@ class Model:
         for name, e in self.outputs.items():
             check(e, f"output {name!r}")
 
+
+
+INERTIA_TOL = 32 * float(np.finfo(float).eps)  # on the triangle margins relative to the trace
+
+
+def is_planar_inertia(I: sp.Matrix) -> bool:
+    """Only ``I_zz`` given (``md.body(..., izz=...)``): the planar form, whose other moments the
+    model leaves unsaid."""
+    return all(sp.sympify(I[i, j]) == 0 for i in range(3) for j in range(3) if (i, j) != (2, 2))
+
+
+def physical_inertia_violation(I: np.ndarray, planar: bool = False) -> list[float] | None:
+    """The principal moments of a central inertia that no mass distribution has, else None.
+
+    Physical: positive semi-definite and each principal moment at most the sum of the other
+    two (``I_x + I_y >= I_z``, ...). A planar inertia (:func:`is_planar_inertia`) needs
+    ``I_zz >= 0`` only.
+    """
+    if planar:
+        return None if I[2, 2] >= 0 else [float(I[2, 2])]
+    moments = np.linalg.eigvalsh((I + I.T) / 2)
+    scale = max(float(moments.sum()), float(np.finfo(float).tiny))
+    if moments[0] < -INERTIA_TOL * scale or moments[2] - moments[0] - moments[1] > INERTIA_TOL * scale:
+        return [float(e) for e in moments]
+    return None
 
 
 def _is_unit(v: Vector) -> bool:

@@ -1,5 +1,6 @@
 """eomc runtime: loads generated models (no SymPy) and does the numerical work."""
 
-from .model import GeneratedModel, GeneratedModelError, available_models, load
+from .model import GeneratedModel, GeneratedModelError, ParameterDomainError, UnknownModelError, available_models, load
 
-__all__ = ["load", "available_models", "GeneratedModel", "GeneratedModelError"]
+__all__ = ["load", "available_models", "GeneratedModel", "GeneratedModelError", "ParameterDomainError",
+           "UnknownModelError"]

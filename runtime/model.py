@@ -51,6 +51,20 @@ class GeneratedModelError(RuntimeError):
     """The generated files are missing, tampered with, stale or incompatible."""
 
 
+class UnknownModelError(GeneratedModelError, KeyError):
+    """No generated model of that name; the message names the ones there are."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
+class ParameterDomainError(ValueError):
+    """Parameters outside their declared domains (or bodies that no mass distribution has)."""
+
+
+DOMAIN_FUNCTION = "parameter_domain"  # emitted by derive/domains.py: (p) -> (inside, margins, inertia)
+
+
 ParamsLike = None | Mapping[str, float] | Sequence[float] | np.ndarray
 
 
@@ -92,7 +106,20 @@ def load(name: str, root: Path | str | None = None, backend: str = "auto", check
         Compare the manifest's derive/ hash with the sources, when they are present.
     """
     folder = Path(root) if root is not None else GENERATED
+    if not (folder / name / "manifest.json").exists():
+        raise UnknownModelError(unknown_model_message(name, folder))
     return GeneratedModel(folder / name, backend=backend, check_stale=check_stale)
+
+
+def unknown_model_message(name: str, root: Path | str | None = None) -> str:
+    """One line: no model ``name`` under ``root``, the models there are, and what to run if its
+    description exists in ``derive/models/`` but was not generated."""
+    folder = Path(root) if root is not None else GENERATED
+    there = available_models(folder)
+    msg = f"no generated model {name!r} in {folder}; models there: {', '.join(there) or 'none'}"
+    if (DERIVE / "models" / f"{name}.py").exists() and folder.resolve() == GENERATED.resolve():
+        msg += f" (derive/models/{name}.py exists: run `eomc derive {name}`)"
+    return msg
 
 
 class GeneratedModel:
@@ -112,10 +139,14 @@ class GeneratedModel:
         self.param_units: dict[str, str] = {p["name"]: p["unit"] for p in self.manifest["parameters"]}
         self.params: np.ndarray = np.array([p["default"] for p in self.manifest["parameters"]], dtype=float)
         self.params.setflags(write=False)
+        self.param_domains: dict[str, str] = {p["name"]: p["domain"] for p in self.manifest["parameters"]}
         self.backend = _choose_backend(self.folder, self.manifest, backend)
         self._functions: dict[str, GeneratedFunction] = {}
         for entry in self.manifest["functions"]:
             self._functions[entry["name"]] = GeneratedFunction(self, entry, self._load_function(entry))
+        self._domain = self._functions[DOMAIN_FUNCTION]
+        self._domain_ok = b""  # bytes of the last parameter vector that passed the domain check
+        self.check_params(self.params)
 
     # -- functions -------------------------------------------------------------------
     def _load_function(self, entry: dict) -> ca.Function:
@@ -144,8 +175,12 @@ class GeneratedModel:
         return list(super().__dir__()) + list(self._functions)
 
     # -- parameters ------------------------------------------------------------------
-    def param_vector(self, p: ParamsLike = None) -> np.ndarray:
-        """Full parameter vector from None (defaults), a dict of overrides, or a full vector."""
+    def param_vector(self, p: ParamsLike = None, check: bool = True) -> np.ndarray:
+        """Full parameter vector from None (defaults), a dict of overrides, or a full vector.
+
+        Raises :class:`ParameterDomainError` for values outside the declared domains (unless
+        ``check`` is false: the domain function's own calls).
+        """
         if p is None:
             return self.params.copy()
         if isinstance(p, Mapping):
@@ -156,13 +191,70 @@ class GeneratedModel:
                                    f"{', '.join(self.param_names)}")
                 vec[self.param_names.index(key)] = float(val)
             _finite(vec, f"{self.name}: parameters")
+            if check:
+                self.check_params(vec)
             return vec
         vec = np.asarray(p, dtype=float)
         if vec.shape != self.params.shape:
             raise ValueError(f"model {self.name!r}: parameter vector must have shape {self.params.shape} "
                              f"(in the order {self.param_names}), got {vec.shape}")
         _finite(vec, f"{self.name}: parameters")
+        if check:
+            self.check_params(vec)
         return vec
+
+    def check_params(self, p: np.ndarray) -> None:
+        """Raise :class:`ParameterDomainError` when the finite vector ``p`` leaves the domains.
+
+        One call of the compiled ``parameter_domain`` function; the last vector that passed is
+        remembered, so calls with unchanged parameters cost a byte comparison.
+        """
+        key = p.tobytes()
+        if key == self._domain_ok:
+            return
+        f = self._domain
+        with f._lock:
+            f._inbufs[0][:] = p
+            f._eval()
+            inside = f._outbufs[0][0] == 1.0
+        if not inside:
+            raise ParameterDomainError(f"model {self.name!r}: {self.domain_violations(p)}")
+        self._domain_ok = key
+
+    def check_param_rows(self, P: np.ndarray) -> None:
+        """The domain check of every row of ``P`` (N, n_p) in one mapped call; names the first bad row."""
+        inside = self._domain.batch(P)[0]
+        if not np.all(inside == 1.0):
+            row = int(np.flatnonzero(inside != 1.0)[0])
+            raise ParameterDomainError(f"model {self.name!r}: parameter row {row} of {P.shape[0]}: "
+                                       f"{self.domain_violations(P[row])}")
+
+    def domain_violations(self, p: np.ndarray) -> str:
+        """What in ``p`` lies outside the domains, one clause per parameter or body ('' if nothing)."""
+        _, margins, inertia = self._domain(p)
+        spec = self.manifest["parameter_domain"]
+        bodies = spec["inertia_bodies"]
+        said, out = set(), []
+        for m, v in zip(spec["margins"], np.atleast_1d(margins)):
+            if (v > 0 if m["strict"] else v >= 0) or (m["kind"], m["name"]) in said:
+                continue
+            said.add((m["kind"], m["name"]))
+            uses = ", ".join(f"{n} = {p[self.param_names.index(n)]:g}" for n in m["parameters"])
+            if m["kind"] == "parameter":
+                name = m["name"]
+                out.append(f"parameter {name!r} = {p[self.param_names.index(name)]:g} "
+                           f"{self.param_units[name]} lies outside its domain {self.param_domains[name]}")
+            elif m["kind"] == "mass":
+                out.append(f"body {m['name']!r} has mass {v:g} (must be > 0) at {uses}")
+            else:
+                k = bodies.index(m["name"])
+                I = np.asarray(inertia)[:, 3 * k:3 * k + 3]
+                planar = m["what"] == "zz"  # only I_zz given
+                rule = "I_zz must be >= 0" if planar else "each must be >= 0 and at most the sum of the other two"
+                moments = [I[2, 2]] if planar else np.linalg.eigvalsh((I + I.T) / 2)
+                out.append(f"the inertia of body {m['name']!r} is not physical at {uses} (principal moments "
+                           f"{', '.join(f'{e:.4g}' for e in moments)}: {rule})")
+        return "; ".join(out)
 
     def param(self, name: str) -> float:
         """Default value of one parameter."""
@@ -200,6 +292,7 @@ class GeneratedFunction:
         self._nsig = len(self.in_names) - self._has_p
         self._one_vector = len(self.out_shapes) == 1 and self.out_shapes[0][1] == 1 and not self.out_scalar[0]
         self._p_custom = True  # parameter buffer not yet filled
+        self._check_p = self._has_p and self.name != DOMAIN_FUNCTION
         self._sx: ca.Function | None = None
         self._lock = threading.Lock()  # the buffers are shared: one call at a time per function
         self._sig_shapes = self._flat_shapes[:self._nsig]
@@ -270,10 +363,12 @@ class GeneratedFunction:
                     if type(p) is np.ndarray and p.shape == shapes[-1] and p.dtype.kind != "c":
                         bufs[-1][:] = p
                     else:
-                        bufs[-1][:] = self.model.param_vector(p)
+                        bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
                     self._p_custom = True
             if not math.isfinite(np.add.reduce(self._inall)):
                 self._report_nonfinite()
+            if self._check_p and p is not None:
+                self.model.check_params(bufs[-1])
             self._eval()
             if self._one_vector:
                 return self._outbufs[0].copy()
@@ -326,10 +421,12 @@ class GeneratedFunction:
                 cols.append(np.ascontiguousarray(p_rows))
             else:
                 shared.append(True)
-                cols.append(self.model.param_vector(p))
+                cols.append(self.model.param_vector(p, check=self._check_p))
         for name, c in zip(self.in_names, cols):
             if not math.isfinite(np.add.reduce(c, axis=None)):
                 _finite(c, f"{self.model.name}.{self.name}.batch: input {name!r}")
+        if self._check_p and p_rows is not None:
+            self.model.check_param_rows(cols[-1])
         with self._lock:
             buf, ev, outs = self._mapped(N, tuple(shared))
             for i, c in enumerate(cols):

@@ -20,23 +20,23 @@ def build() -> Model:
     """The Leonard model description."""
     md = Model("leonard", __doc__.splitlines()[0])
     P = md.parameter
-    m = P("m", 82.74, "kg", "vehicle mass (Table 3.4)")
-    L = P("L", 0.8128, "m", "body length")
-    W = P("W", 0.6096, "m", "track (distance between the wheels)")
-    R = P("R", 0.127, "m", "wheel radius")
+    m = P("m", 82.74, "kg", "vehicle mass (Table 3.4)", "positive")
+    L = P("L", 0.8128, "m", "body length", "positive")
+    W = P("W", 0.6096, "m", "track (distance between the wheels)", "positive")
+    R = P("R", 0.127, "m", "wheel radius", "positive")
     L_A = P("L_A", 0.2032, "m", "signed distance from C to the axle midpoint A")
     L_B = P("L_B", 0.4064, "m", "signed distance from C to the mass centre B*")
     L_S = P("L_S", 0.4064, "m", "signed distance from C to the GPS antenna S")
     # Erratum L9 (ours): Table 3.4 prints "9.7401 mph = 1.3542 m/s"; 9.7401 mph is 4.3542 m/s, the
     # 10 mph requirement (Ch. II) and the value that reproduces Table 4.1's x-dot column.
     V = P("V", 4.3542, "m/s", "nominal speed along y (9.7401 mph, erratum L9); negative for backward motion")
-    R_a = P("R_a", 0.28, "ohm", "armature resistance")
-    k_T = P("k_T", 0.215, "N m/A", "motor torque constant")
+    R_a = P("R_a", 0.28, "ohm", "armature resistance", "positive")
+    k_T = P("k_T", 0.215, "N m/A", "motor torque constant", "positive")
     # Erratum L1: 1.344 is the datasheet's 22.4 V/krpm per rev/s; SI would be 0.2139 V s/rad.
-    k_E = P("k_E", 1.344, "V s/rad", "back-EMF constant as printed (erratum L1)")
-    J = P("J", 2.33e-4, "kg m^2", "rotor inertia (erratum L8)")
-    f_V = P("f_V", 0.003, "N m s/rad", "viscous friction at the motor shaft")
-    N = P("N", 3.2727, "1", "reducer ratio")
+    k_E = P("k_E", 1.344, "V s/rad", "back-EMF constant as printed (erratum L1)", "positive")
+    J = P("J", 2.33e-4, "kg m^2", "rotor inertia (erratum L8)", "nonnegative")
+    f_V = P("f_V", 0.003, "N m s/rad", "viscous friction at the motor shaft", "nonnegative")
+    N = P("N", 3.2727, "1", "reducer ratio", "positive")
 
     x, y, phi = md.coordinates("x y phi")
     md.independent_speeds = [y.diff(T), phi.diff(T)]  # Kane's choice in Appendix C

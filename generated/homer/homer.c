@@ -42,6 +42,7 @@ extern "C" {
 #define casadi_f18 CASADI_PREFIX(f18)
 #define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
+#define casadi_f20 CASADI_PREFIX(f20)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
@@ -59,6 +60,8 @@ extern "C" {
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
 #define casadi_s6 CASADI_PREFIX(s6)
+#define casadi_s7 CASADI_PREFIX(s7)
+#define casadi_s8 CASADI_PREFIX(s8)
 #define casadi_sq CASADI_PREFIX(sq)
 
 /* Symbol visibility in DLLs */
@@ -121,6 +124,8 @@ static const casadi_int casadi_s3[3] = {3, 6, 1};
 static const casadi_int casadi_s4[3] = {3, 1, 1};
 static const casadi_int casadi_s5[3] = {1, 1, 1};
 static const casadi_int casadi_s6[3] = {3, 3, 1};
+static const casadi_int casadi_s7[3] = {21, 1, 1};
+static const casadi_int casadi_s8[3] = {3, 12, 1};
 
 /* mass_matrix:(q[6],p[16])->(M[6x6]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -16744,6 +16749,212 @@ CASADI_SYMBOL_EXPORT int limit_forces_work(casadi_int *sz_arg, casadi_int* sz_re
 CASADI_SYMBOL_EXPORT int limit_forces_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 4*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* parameter_domain:(p[16])->(inside,margins[21],inertia[3x12]) */
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18;
+  a00=1.;
+  a01=0.;
+  a02=arg[0]? arg[0][0] : 0;
+  a03=(a01<a02);
+  a03=(a03==a00);
+  a04=(a00&&a03);
+  a05=arg[0]? arg[0][1] : 0;
+  a06=(a01<a05);
+  a06=(a06==a00);
+  a04=(a04&&a06);
+  a07=arg[0]? arg[0][2] : 0;
+  a08=(a01<a07);
+  a08=(a08==a00);
+  a04=(a04&&a08);
+  a08=arg[0]? arg[0][3] : 0;
+  a09=(a01<a08);
+  a09=(a09==a00);
+  a04=(a04&&a09);
+  a09=arg[0]? arg[0][4] : 0;
+  a10=(a01<a09);
+  a10=(a10==a00);
+  a04=(a04&&a10);
+  a10=arg[0]? arg[0][5] : 0;
+  a11=(a01<=a10);
+  a11=(a11==a00);
+  a04=(a04&&a11);
+  a11=arg[0]? arg[0][6] : 0;
+  a12=(a01<a11);
+  a12=(a12==a00);
+  a04=(a04&&a12);
+  a12=arg[0]? arg[0][7] : 0;
+  a13=(a01<a12);
+  a13=(a13==a00);
+  a04=(a04&&a13);
+  a13=arg[0]? arg[0][11] : 0;
+  a14=(a01<a13);
+  a14=(a14==a00);
+  a04=(a04&&a14);
+  a14=arg[0]? arg[0][12] : 0;
+  a15=(a01<a14);
+  a15=(a15==a00);
+  a04=(a04&&a15);
+  a15=arg[0]? arg[0][13] : 0;
+  a16=(a01<a15);
+  a16=(a16==a00);
+  a04=(a04&&a16);
+  a16=arg[0]? arg[0][14] : 0;
+  a17=(a01<a16);
+  a17=(a17==a00);
+  a04=(a04&&a17);
+  a17=arg[0]? arg[0][15] : 0;
+  a18=(a01<a17);
+  a18=(a18==a00);
+  a04=(a04&&a18);
+  a04=(a04&&a03);
+  a04=(a04&&a06);
+  a04=(a04&&a06);
+  a04=(a04&&a06);
+  a06=(a01<=a07);
+  a06=(a06==a00);
+  a04=(a04&&a06);
+  a06=(a01<=a08);
+  a06=(a06==a00);
+  a04=(a04&&a06);
+  a04=(a04&&a06);
+  a04=(a04&&a06);
+  if (res[0]!=0) res[0][0]=a04;
+  if (res[1]!=0) res[1][0]=a02;
+  if (res[1]!=0) res[1][1]=a05;
+  if (res[1]!=0) res[1][2]=a07;
+  if (res[1]!=0) res[1][3]=a08;
+  if (res[1]!=0) res[1][4]=a09;
+  if (res[1]!=0) res[1][5]=a10;
+  if (res[1]!=0) res[1][6]=a11;
+  if (res[1]!=0) res[1][7]=a12;
+  if (res[1]!=0) res[1][8]=a13;
+  if (res[1]!=0) res[1][9]=a14;
+  if (res[1]!=0) res[1][10]=a15;
+  if (res[1]!=0) res[1][11]=a16;
+  if (res[1]!=0) res[1][12]=a17;
+  if (res[1]!=0) res[1][13]=a02;
+  if (res[1]!=0) res[1][14]=a05;
+  if (res[1]!=0) res[1][15]=a05;
+  if (res[1]!=0) res[1][16]=a05;
+  if (res[1]!=0) res[1][17]=a07;
+  if (res[1]!=0) res[1][18]=a08;
+  if (res[1]!=0) res[1][19]=a08;
+  if (res[1]!=0) res[1][20]=a08;
+  if (res[2]!=0) res[2][0]=a01;
+  if (res[2]!=0) res[2][1]=a01;
+  if (res[2]!=0) res[2][2]=a01;
+  if (res[2]!=0) res[2][3]=a01;
+  if (res[2]!=0) res[2][4]=a01;
+  if (res[2]!=0) res[2][5]=a01;
+  if (res[2]!=0) res[2][6]=a01;
+  if (res[2]!=0) res[2][7]=a01;
+  if (res[2]!=0) res[2][8]=a07;
+  if (res[2]!=0) res[2][9]=a01;
+  if (res[2]!=0) res[2][10]=a01;
+  if (res[2]!=0) res[2][11]=a01;
+  if (res[2]!=0) res[2][12]=a01;
+  if (res[2]!=0) res[2][13]=a01;
+  if (res[2]!=0) res[2][14]=a01;
+  if (res[2]!=0) res[2][15]=a01;
+  if (res[2]!=0) res[2][16]=a01;
+  if (res[2]!=0) res[2][17]=a08;
+  if (res[2]!=0) res[2][18]=a01;
+  if (res[2]!=0) res[2][19]=a01;
+  if (res[2]!=0) res[2][20]=a01;
+  if (res[2]!=0) res[2][21]=a01;
+  if (res[2]!=0) res[2][22]=a01;
+  if (res[2]!=0) res[2][23]=a01;
+  if (res[2]!=0) res[2][24]=a01;
+  if (res[2]!=0) res[2][25]=a01;
+  if (res[2]!=0) res[2][26]=a08;
+  if (res[2]!=0) res[2][27]=a01;
+  if (res[2]!=0) res[2][28]=a01;
+  if (res[2]!=0) res[2][29]=a01;
+  if (res[2]!=0) res[2][30]=a01;
+  if (res[2]!=0) res[2][31]=a01;
+  if (res[2]!=0) res[2][32]=a01;
+  if (res[2]!=0) res[2][33]=a01;
+  if (res[2]!=0) res[2][34]=a01;
+  if (res[2]!=0) res[2][35]=a08;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f20(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_out(void) { return 3;}
+
+CASADI_SYMBOL_EXPORT casadi_real parameter_domain_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "inside";
+    case 1: return "margins";
+    case 2: return "inertia";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s5;
+    case 1: return casadi_s7;
+    case 2: return casadi_s8;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 3;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 3*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;

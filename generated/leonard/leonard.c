@@ -42,6 +42,7 @@ extern "C" {
 #define casadi_f18 CASADI_PREFIX(f18)
 #define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
+#define casadi_f20 CASADI_PREFIX(f20)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
@@ -52,6 +53,7 @@ extern "C" {
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
+#define casadi_s11 CASADI_PREFIX(s11)
 #define casadi_s2 CASADI_PREFIX(s2)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
@@ -99,6 +101,7 @@ static const casadi_int casadi_s7[3] = {5, 5, 1};
 static const casadi_int casadi_s8[3] = {5, 2, 1};
 static const casadi_int casadi_s9[3] = {2, 5, 1};
 static const casadi_int casadi_s10[3] = {4, 5, 1};
+static const casadi_int casadi_s11[3] = {12, 1, 1};
 
 /* mass_matrix:(q[3],p[14])->(M[3x3]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -2805,8 +2808,164 @@ CASADI_SYMBOL_EXPORT int output_matrix_work_bytes(casadi_int *sz_arg, casadi_int
   return 0;
 }
 
-/* constraint_force:(q[3],qd[3],u[2],p[14])->(lam) */
+/* parameter_domain:(p[14])->(inside,margins[12],inertia[3x3]) */
 static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15;
+  a00=1.;
+  a01=0.;
+  a02=arg[0]? arg[0][0] : 0;
+  a03=(a01<a02);
+  a03=(a03==a00);
+  a04=(a00&&a03);
+  a05=arg[0]? arg[0][1] : 0;
+  a06=(a01<a05);
+  a06=(a06==a00);
+  a04=(a04&&a06);
+  a06=arg[0]? arg[0][2] : 0;
+  a07=(a01<a06);
+  a07=(a07==a00);
+  a04=(a04&&a07);
+  a07=arg[0]? arg[0][3] : 0;
+  a08=(a01<a07);
+  a08=(a08==a00);
+  a04=(a04&&a08);
+  a08=arg[0]? arg[0][8] : 0;
+  a09=(a01<a08);
+  a09=(a09==a00);
+  a04=(a04&&a09);
+  a09=arg[0]? arg[0][9] : 0;
+  a10=(a01<a09);
+  a10=(a10==a00);
+  a04=(a04&&a10);
+  a10=arg[0]? arg[0][10] : 0;
+  a11=(a01<a10);
+  a11=(a11==a00);
+  a04=(a04&&a11);
+  a11=arg[0]? arg[0][11] : 0;
+  a12=(a01<=a11);
+  a12=(a12==a00);
+  a04=(a04&&a12);
+  a12=arg[0]? arg[0][12] : 0;
+  a13=(a01<=a12);
+  a13=(a13==a00);
+  a04=(a04&&a13);
+  a13=arg[0]? arg[0][13] : 0;
+  a14=(a01<a13);
+  a14=(a14==a00);
+  a04=(a04&&a14);
+  a04=(a04&&a03);
+  a03=8.3333333333333329e-02;
+  a03=(a03*a02);
+  a14=casadi_sq(a05);
+  a15=casadi_sq(a06);
+  a14=(a14+a15);
+  a03=(a03*a14);
+  a14=(a01<=a03);
+  a14=(a14==a00);
+  a04=(a04&&a14);
+  if (res[0]!=0) res[0][0]=a04;
+  if (res[1]!=0) res[1][0]=a02;
+  if (res[1]!=0) res[1][1]=a05;
+  if (res[1]!=0) res[1][2]=a06;
+  if (res[1]!=0) res[1][3]=a07;
+  if (res[1]!=0) res[1][4]=a08;
+  if (res[1]!=0) res[1][5]=a09;
+  if (res[1]!=0) res[1][6]=a10;
+  if (res[1]!=0) res[1][7]=a11;
+  if (res[1]!=0) res[1][8]=a12;
+  if (res[1]!=0) res[1][9]=a13;
+  if (res[1]!=0) res[1][10]=a02;
+  if (res[1]!=0) res[1][11]=a03;
+  if (res[2]!=0) res[2][0]=a01;
+  if (res[2]!=0) res[2][1]=a01;
+  if (res[2]!=0) res[2][2]=a01;
+  if (res[2]!=0) res[2][3]=a01;
+  if (res[2]!=0) res[2][4]=a01;
+  if (res[2]!=0) res[2][5]=a01;
+  if (res[2]!=0) res[2][6]=a01;
+  if (res[2]!=0) res[2][7]=a01;
+  if (res[2]!=0) res[2][8]=a03;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f19(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_out(void) { return 3;}
+
+CASADI_SYMBOL_EXPORT casadi_real parameter_domain_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "inside";
+    case 1: return "margins";
+    case 2: return "inertia";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s4;
+    case 1: return casadi_s11;
+    case 2: return casadi_s2;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 3;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 3*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* constraint_force:(q[3],qd[3],u[2],p[14])->(lam) */
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24;
@@ -2943,7 +3102,7 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f19(arg, res, iw, w, mem);
+  return casadi_f20(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int constraint_force_checkout(void) {

@@ -35,6 +35,7 @@ extern "C" {
 #define casadi_f11 CASADI_PREFIX(f11)
 #define casadi_f12 CASADI_PREFIX(f12)
 #define casadi_f13 CASADI_PREFIX(f13)
+#define casadi_f14 CASADI_PREFIX(f14)
 #define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
@@ -43,9 +44,12 @@ extern "C" {
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
+#define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
+#define casadi_s11 CASADI_PREFIX(s11)
+#define casadi_s12 CASADI_PREFIX(s12)
 #define casadi_s2 CASADI_PREFIX(s2)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
@@ -73,6 +77,15 @@ extern "C" {
 
 casadi_real casadi_sq(casadi_real x) { return x*x;}
 
+casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+/* Pre-c99 compatibility */
+#if __STDC_VERSION__ < 199901L
+  return x>y ? x : y;
+#else
+  return fmax(x, y);
+#endif
+}
+
 /* Configuration this file was compiled with */
 CASADI_SYMBOL_EXPORT void whipple_casadi_version(int* major, int* minor, int* patch) {
   *major = 3;
@@ -93,6 +106,8 @@ static const casadi_int casadi_s7[3] = {2, 1, 1};
 static const casadi_int casadi_s8[3] = {4, 4, 1};
 static const casadi_int casadi_s9[3] = {4, 2, 1};
 static const casadi_int casadi_s10[3] = {2, 2, 1};
+static const casadi_int casadi_s11[3] = {49, 1, 1};
+static const casadi_int casadi_s12[3] = {3, 12, 1};
 
 /* mass_matrix:(q[8],p[27])->(M[8x8]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -34070,6 +34085,483 @@ CASADI_SYMBOL_EXPORT int benchmark_matrices_work(casadi_int *sz_arg, casadi_int*
 CASADI_SYMBOL_EXPORT int benchmark_matrices_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 4*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* parameter_domain:(p[27])->(inside,margins[49],inertia[3x12]) */
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40, a41, a42, a43, a44, a45, a46, a47;
+  casadi_real a48, a49, a50, a51, a52, a53, a54, a55, a56;
+  a00=1.;
+  a01=0.;
+  a02=arg[0]? arg[0][0] : 0;
+  a03=(a01<a02);
+  a03=(a03==a00);
+  a03=(a00&&a03);
+  a04=arg[0]? arg[0][5] : 0;
+  a05=(a01<a04);
+  a05=(a05==a00);
+  a03=(a03&&a05);
+  a05=arg[0]? arg[0][6] : 0;
+  a06=(a01<a05);
+  a06=(a06==a00);
+  a03=(a03&&a06);
+  a07=arg[0]? arg[0][7] : 0;
+  a08=(a01<a07);
+  a08=(a08==a00);
+  a03=(a03&&a08);
+  a08=arg[0]? arg[0][8] : 0;
+  a09=(a01<a08);
+  a09=(a09==a00);
+  a03=(a03&&a09);
+  a09=arg[0]? arg[0][11] : 0;
+  a10=(a01<a09);
+  a10=(a10==a00);
+  a03=(a03&&a10);
+  a11=arg[0]? arg[0][12] : 0;
+  a12=(a01<a11);
+  a12=(a12==a00);
+  a03=(a03&&a12);
+  a12=arg[0]? arg[0][13] : 0;
+  a13=(a01<a12);
+  a13=(a13==a00);
+  a03=(a03&&a13);
+  a13=arg[0]? arg[0][14] : 0;
+  a14=(a01<a13);
+  a14=(a14==a00);
+  a03=(a03&&a14);
+  a14=arg[0]? arg[0][18] : 0;
+  a15=(a01<a14);
+  a15=(a15==a00);
+  a03=(a03&&a15);
+  a16=arg[0]? arg[0][19] : 0;
+  a17=(a01<a16);
+  a17=(a17==a00);
+  a03=(a03&&a17);
+  a17=arg[0]? arg[0][20] : 0;
+  a18=(a01<a17);
+  a18=(a18==a00);
+  a03=(a03&&a18);
+  a18=arg[0]? arg[0][21] : 0;
+  a19=(a01<a18);
+  a19=(a19==a00);
+  a03=(a03&&a19);
+  a19=arg[0]? arg[0][23] : 0;
+  a20=(a01<a19);
+  a20=(a20==a00);
+  a03=(a03&&a20);
+  a20=arg[0]? arg[0][24] : 0;
+  a21=(a01<a20);
+  a21=(a21==a00);
+  a03=(a03&&a21);
+  a22=arg[0]? arg[0][25] : 0;
+  a23=(a01<a22);
+  a23=(a23==a00);
+  a03=(a03&&a23);
+  a23=arg[0]? arg[0][26] : 0;
+  a24=(a01<a23);
+  a24=(a24==a00);
+  a03=(a03&&a24);
+  a03=(a03&&a06);
+  a03=(a03&&a10);
+  a03=(a03&&a15);
+  a03=(a03&&a21);
+  a21=(a07+a08);
+  a21=(a21+a07);
+  a15=2.;
+  a21=(a21/a15);
+  a10=(a21-a07);
+  a21=(a21-a08);
+  a06=(a10+a21);
+  a06=(a06+a10);
+  a24=2.2250738585072014e-308;
+  a06=casadi_fmax(a06,a24);
+  a10=(a10/a06);
+  a25=7.1054273576010019e-15;
+  a26=(a10+a25);
+  a27=(a01<=a26);
+  a27=(a27==a00);
+  a03=(a03&&a27);
+  a21=(a21/a06);
+  a06=(a21+a25);
+  a28=(a01<=a06);
+  a28=(a28==a00);
+  a03=(a03&&a28);
+  a03=(a03&&a27);
+  a27=(a10*a21);
+  a27=(a27+a25);
+  a28=(a01<=a27);
+  a28=(a28==a00);
+  a03=(a03&&a28);
+  a28=casadi_sq(a10);
+  a28=(a28+a25);
+  a29=(a01<=a28);
+  a29=(a29==a00);
+  a03=(a03&&a29);
+  a21=(a21*a10);
+  a29=(a21+a25);
+  a30=(a01<=a29);
+  a30=(a30==a00);
+  a03=(a03&&a30);
+  a10=(a10*a21);
+  a10=(a10+a25);
+  a21=(a01<=a10);
+  a21=(a21==a00);
+  a03=(a03&&a21);
+  a21=arg[0]? arg[0][2] : 0;
+  a30=cos(a21);
+  a31=(a30*a11);
+  a21=sin(a21);
+  a32=arg[0]? arg[0][15] : 0;
+  a33=(a21*a32);
+  a31=(a31-a33);
+  a34=(a30*a31);
+  a32=(a30*a32);
+  a35=(a21*a13);
+  a35=(a32-a35);
+  a36=(a21*a35);
+  a34=(a34-a36);
+  a36=(a34+a12);
+  a37=(a30*a13);
+  a33=(a33+a37);
+  a37=(a30*a33);
+  a38=(a21*a11);
+  a32=(a32+a38);
+  a38=(a21*a32);
+  a37=(a37+a38);
+  a36=(a36+a37);
+  a36=(a36/a15);
+  a38=(a36-a34);
+  a39=(a36-a12);
+  a40=(a38+a39);
+  a36=(a36-a37);
+  a40=(a40+a36);
+  a40=casadi_fmax(a40,a24);
+  a38=(a38/a40);
+  a41=(a38+a25);
+  a42=(a01<=a41);
+  a42=(a42==a00);
+  a03=(a03&&a42);
+  a39=(a39/a40);
+  a42=(a39+a25);
+  a43=(a01<=a42);
+  a43=(a43==a00);
+  a03=(a03&&a43);
+  a36=(a36/a40);
+  a43=(a36+a25);
+  a44=(a01<=a43);
+  a44=(a44==a00);
+  a03=(a03&&a44);
+  a44=(a38*a39);
+  a44=(a44+a25);
+  a45=(a01<=a44);
+  a45=(a45==a00);
+  a03=(a03&&a45);
+  a45=(a38*a36);
+  a35=(a30*a35);
+  a31=(a21*a31);
+  a35=(a35+a31);
+  a31=(a35/a40);
+  a32=(a30*a32);
+  a33=(a21*a33);
+  a32=(a32-a33);
+  a40=(a32/a40);
+  a33=(a31*a40);
+  a45=(a45-a33);
+  a45=(a45+a25);
+  a33=(a01<=a45);
+  a33=(a33==a00);
+  a03=(a03&&a33);
+  a36=(a39*a36);
+  a33=(a36+a25);
+  a46=(a01<=a33);
+  a46=(a46==a00);
+  a03=(a03&&a46);
+  a38=(a38*a36);
+  a39=(a39*a40);
+  a31=(a31*a39);
+  a38=(a38-a31);
+  a38=(a38+a25);
+  a31=(a01<=a38);
+  a31=(a31==a00);
+  a03=(a03&&a31);
+  a31=(a30*a16);
+  a39=arg[0]? arg[0][22] : 0;
+  a40=(a21*a39);
+  a31=(a31-a40);
+  a36=(a30*a31);
+  a39=(a30*a39);
+  a46=(a21*a18);
+  a46=(a39-a46);
+  a47=(a21*a46);
+  a36=(a36-a47);
+  a47=(a36+a17);
+  a48=(a30*a18);
+  a40=(a40+a48);
+  a48=(a30*a40);
+  a49=(a21*a16);
+  a39=(a39+a49);
+  a49=(a21*a39);
+  a48=(a48+a49);
+  a47=(a47+a48);
+  a47=(a47/a15);
+  a49=(a47-a36);
+  a50=(a47-a17);
+  a51=(a49+a50);
+  a47=(a47-a48);
+  a51=(a51+a47);
+  a51=casadi_fmax(a51,a24);
+  a49=(a49/a51);
+  a52=(a49+a25);
+  a53=(a01<=a52);
+  a53=(a53==a00);
+  a03=(a03&&a53);
+  a50=(a50/a51);
+  a53=(a50+a25);
+  a54=(a01<=a53);
+  a54=(a54==a00);
+  a03=(a03&&a54);
+  a47=(a47/a51);
+  a54=(a47+a25);
+  a55=(a01<=a54);
+  a55=(a55==a00);
+  a03=(a03&&a55);
+  a55=(a49*a50);
+  a55=(a55+a25);
+  a56=(a01<=a55);
+  a56=(a56==a00);
+  a03=(a03&&a56);
+  a56=(a49*a47);
+  a46=(a30*a46);
+  a31=(a21*a31);
+  a46=(a46+a31);
+  a31=(a46/a51);
+  a30=(a30*a39);
+  a21=(a21*a40);
+  a30=(a30-a21);
+  a51=(a30/a51);
+  a21=(a31*a51);
+  a56=(a56-a21);
+  a56=(a56+a25);
+  a21=(a01<=a56);
+  a21=(a21==a00);
+  a03=(a03&&a21);
+  a47=(a50*a47);
+  a21=(a47+a25);
+  a40=(a01<=a21);
+  a40=(a40==a00);
+  a03=(a03&&a40);
+  a49=(a49*a47);
+  a50=(a50*a51);
+  a31=(a31*a50);
+  a49=(a49-a31);
+  a49=(a49+a25);
+  a31=(a01<=a49);
+  a31=(a31==a00);
+  a03=(a03&&a31);
+  a31=(a22+a23);
+  a31=(a31+a22);
+  a31=(a31/a15);
+  a15=(a31-a22);
+  a31=(a31-a23);
+  a50=(a15+a31);
+  a50=(a50+a15);
+  a50=casadi_fmax(a50,a24);
+  a15=(a15/a50);
+  a24=(a15+a25);
+  a51=(a01<=a24);
+  a51=(a51==a00);
+  a03=(a03&&a51);
+  a31=(a31/a50);
+  a50=(a31+a25);
+  a47=(a01<=a50);
+  a47=(a47==a00);
+  a03=(a03&&a47);
+  a03=(a03&&a51);
+  a51=(a15*a31);
+  a51=(a51+a25);
+  a47=(a01<=a51);
+  a47=(a47==a00);
+  a03=(a03&&a47);
+  a47=casadi_sq(a15);
+  a47=(a47+a25);
+  a40=(a01<=a47);
+  a40=(a40==a00);
+  a03=(a03&&a40);
+  a31=(a31*a15);
+  a40=(a31+a25);
+  a39=(a01<=a40);
+  a39=(a39==a00);
+  a03=(a03&&a39);
+  a15=(a15*a31);
+  a15=(a15+a25);
+  a25=(a01<=a15);
+  a25=(a25==a00);
+  a03=(a03&&a25);
+  if (res[0]!=0) res[0][0]=a03;
+  if (res[1]!=0) res[1][0]=a02;
+  if (res[1]!=0) res[1][1]=a04;
+  if (res[1]!=0) res[1][2]=a05;
+  if (res[1]!=0) res[1][3]=a07;
+  if (res[1]!=0) res[1][4]=a08;
+  if (res[1]!=0) res[1][5]=a09;
+  if (res[1]!=0) res[1][6]=a11;
+  if (res[1]!=0) res[1][7]=a12;
+  if (res[1]!=0) res[1][8]=a13;
+  if (res[1]!=0) res[1][9]=a14;
+  if (res[1]!=0) res[1][10]=a16;
+  if (res[1]!=0) res[1][11]=a17;
+  if (res[1]!=0) res[1][12]=a18;
+  if (res[1]!=0) res[1][13]=a19;
+  if (res[1]!=0) res[1][14]=a20;
+  if (res[1]!=0) res[1][15]=a22;
+  if (res[1]!=0) res[1][16]=a23;
+  if (res[1]!=0) res[1][17]=a05;
+  if (res[1]!=0) res[1][18]=a09;
+  if (res[1]!=0) res[1][19]=a14;
+  if (res[1]!=0) res[1][20]=a20;
+  if (res[1]!=0) res[1][21]=a26;
+  if (res[1]!=0) res[1][22]=a06;
+  if (res[1]!=0) res[1][23]=a26;
+  if (res[1]!=0) res[1][24]=a27;
+  if (res[1]!=0) res[1][25]=a28;
+  if (res[1]!=0) res[1][26]=a29;
+  if (res[1]!=0) res[1][27]=a10;
+  if (res[1]!=0) res[1][28]=a41;
+  if (res[1]!=0) res[1][29]=a42;
+  if (res[1]!=0) res[1][30]=a43;
+  if (res[1]!=0) res[1][31]=a44;
+  if (res[1]!=0) res[1][32]=a45;
+  if (res[1]!=0) res[1][33]=a33;
+  if (res[1]!=0) res[1][34]=a38;
+  if (res[1]!=0) res[1][35]=a52;
+  if (res[1]!=0) res[1][36]=a53;
+  if (res[1]!=0) res[1][37]=a54;
+  if (res[1]!=0) res[1][38]=a55;
+  if (res[1]!=0) res[1][39]=a56;
+  if (res[1]!=0) res[1][40]=a21;
+  if (res[1]!=0) res[1][41]=a49;
+  if (res[1]!=0) res[1][42]=a24;
+  if (res[1]!=0) res[1][43]=a50;
+  if (res[1]!=0) res[1][44]=a24;
+  if (res[1]!=0) res[1][45]=a51;
+  if (res[1]!=0) res[1][46]=a47;
+  if (res[1]!=0) res[1][47]=a40;
+  if (res[1]!=0) res[1][48]=a15;
+  if (res[2]!=0) res[2][0]=a07;
+  if (res[2]!=0) res[2][1]=a01;
+  if (res[2]!=0) res[2][2]=a01;
+  if (res[2]!=0) res[2][3]=a01;
+  if (res[2]!=0) res[2][4]=a08;
+  if (res[2]!=0) res[2][5]=a01;
+  if (res[2]!=0) res[2][6]=a01;
+  if (res[2]!=0) res[2][7]=a01;
+  if (res[2]!=0) res[2][8]=a07;
+  if (res[2]!=0) res[2][9]=a34;
+  if (res[2]!=0) res[2][10]=a01;
+  if (res[2]!=0) res[2][11]=a32;
+  if (res[2]!=0) res[2][12]=a01;
+  if (res[2]!=0) res[2][13]=a12;
+  if (res[2]!=0) res[2][14]=a01;
+  if (res[2]!=0) res[2][15]=a35;
+  if (res[2]!=0) res[2][16]=a01;
+  if (res[2]!=0) res[2][17]=a37;
+  if (res[2]!=0) res[2][18]=a36;
+  if (res[2]!=0) res[2][19]=a01;
+  if (res[2]!=0) res[2][20]=a30;
+  if (res[2]!=0) res[2][21]=a01;
+  if (res[2]!=0) res[2][22]=a17;
+  if (res[2]!=0) res[2][23]=a01;
+  if (res[2]!=0) res[2][24]=a46;
+  if (res[2]!=0) res[2][25]=a01;
+  if (res[2]!=0) res[2][26]=a48;
+  if (res[2]!=0) res[2][27]=a22;
+  if (res[2]!=0) res[2][28]=a01;
+  if (res[2]!=0) res[2][29]=a01;
+  if (res[2]!=0) res[2][30]=a01;
+  if (res[2]!=0) res[2][31]=a23;
+  if (res[2]!=0) res[2][32]=a01;
+  if (res[2]!=0) res[2][33]=a01;
+  if (res[2]!=0) res[2][34]=a01;
+  if (res[2]!=0) res[2][35]=a22;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f14(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void parameter_domain_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_in(void) { return 1;}
+
+CASADI_SYMBOL_EXPORT casadi_int parameter_domain_n_out(void) { return 3;}
+
+CASADI_SYMBOL_EXPORT casadi_real parameter_domain_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* parameter_domain_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "inside";
+    case 1: return "margins";
+    case 2: return "inertia";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* parameter_domain_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s6;
+    case 1: return casadi_s11;
+    case 2: return casadi_s12;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 3;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int parameter_domain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 3*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;

@@ -269,6 +269,24 @@ int benchmark_matrices_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi
 #define benchmark_matrices_SZ_RES 4
 #define benchmark_matrices_SZ_IW 0
 #define benchmark_matrices_SZ_W 0
+int parameter_domain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int parameter_domain_checkout(void);
+void parameter_domain_release(int mem);
+void parameter_domain_incref(void);
+void parameter_domain_decref(void);
+casadi_int parameter_domain_n_in(void);
+casadi_int parameter_domain_n_out(void);
+casadi_real parameter_domain_default_in(casadi_int i);
+const char* parameter_domain_name_in(casadi_int i);
+const char* parameter_domain_name_out(casadi_int i);
+const casadi_int* parameter_domain_sparsity_in(casadi_int i);
+const casadi_int* parameter_domain_sparsity_out(casadi_int i);
+int parameter_domain_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int parameter_domain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define parameter_domain_SZ_ARG 1
+#define parameter_domain_SZ_RES 3
+#define parameter_domain_SZ_IW 0
+#define parameter_domain_SZ_W 0
 void whipple_casadi_version(int* major, int* minor, int* patch);
 int whipple_casadi_int_size(void);
 int whipple_casadi_real_size(void);

@@ -76,3 +76,27 @@ def test_failing_model_fails_make_models_and_keeps_generated(tmp_path):
     assert res.returncode == 1
     assert "non-positive mass" in res.stderr and "left unchanged" in res.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_default_outside_its_domain_is_named():
+    md = cart()
+    md.parameter("c", -0.2, "N s/m", "drag coefficient", domain="nonnegative")
+    with pytest.raises(ModelError, match=r"model 'cart': parameter 'c' default -0.2 N s/m lies outside its domain "
+                                         r"\[0, inf\)"):
+        md.validate()
+    md = cart()
+    md.parameter("e", 1.5, "1", "restitution", domain=(0, 1))
+    with pytest.raises(ModelError, match=r"parameter 'e' default 1.5 1 lies outside its domain \[0, 1\]"):
+        md.validate()
+    md = cart()
+    md.parameter("e", 0.0, "1", "efficiency", domain=sp.Interval.Lopen(0, 1))
+    with pytest.raises(ModelError, match=r"parameter 'e' default 0 1 lies outside its domain \(0, 1\]"):
+        md.validate()
+
+
+def test_unknown_domain_is_refused():
+    with pytest.raises(ModelError, match=r"model 'cart': parameter 'c': parameter domain 'postive' is not one of "
+                                         r"real, positive, nonnegative"):
+        cart().parameter("c", 1.0, "N s/m", "drag", domain="postive")
+    with pytest.raises(ModelError, match=r"must be an interval of the reals"):
+        cart().parameter("c", 1.0, "N s/m", "drag", domain=sp.FiniteSet(1, 2))

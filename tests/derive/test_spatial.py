@@ -149,14 +149,27 @@ def test_gravity_declared_twice():
         md.gravity(9.81 * md.frame.z)
 
 
-def test_inertia_not_positive_definite():
+@pytest.mark.parametrize("moments, products", [((1.0, 1.0, 1.0), (0, 0, 2.0)),  # not positive semi-definite
+                                                ((1.0, 1.0, 2.5), (0, 0, 0)),  # positive, but 1 + 1 < 2.5
+                                                ((0.5, 1.0, 2.0), (0, 0.3, 0))])  # the same, turned by a product
+def test_inertia_no_mass_distribution_has(moments, products):
     md = Model("bad_inertia")
     (a,) = md.coordinates("a")
     N, O = md.inertial_frame("N")
     B = N.orientnew("B", "Axis", [a, N.z])
-    md.body("plate", O, B, 1.0, inertia_dyadic=inertia(B, 1.0, 1.0, 1.0, 0, 0, 2.0))
-    with pytest.raises(ModelError, match=r"model 'bad_inertia': the inertia of body 'plate' is not positive"):
+    md.body("plate", O, B, 1.0, inertia_dyadic=inertia(B, *moments, *products))
+    with pytest.raises(ModelError, match=r"model 'bad_inertia': the inertia of body 'plate' is not physical at the "
+                                         r"default parameters \(principal moments .*at most the sum of the other two"):
         md.validate()
+
+
+def test_thin_disc_inertia_given_exactly_is_physical():
+    md = Model("thin_disc")
+    (a,) = md.coordinates("a")
+    N, O = md.inertial_frame("N")
+    B = N.orientnew("B", "Axis", [a, N.z])
+    md.body("disc", O, B, 1.0, inertia_dyadic=inertia(B, 0.1, 0.2, 0.1))  # I_axle = 2 I_diameter: on the edge
+    md.validate()
 
 
 def test_wheel_axis_not_fixed_in_its_body():

@@ -146,9 +146,15 @@ def test_manifest_version_and_garbage(copy):
         runtime.load("leonard", root=copy.parent)
 
 
-def test_missing_model(tmp_path):
-    with pytest.raises(GeneratedModelError, match=r"missing manifest.json.*make models"):
-        runtime.load("nothing", root=tmp_path)
+def test_missing_model(tmp_path, copy):
+    with pytest.raises(GeneratedModelError, match=r"no generated model 'nothing' in .*; models there: none$"):
+        runtime.load("nothing", root=tmp_path / "empty")
+    with pytest.raises(runtime.UnknownModelError, match=r"no generated model 'homr' in .*; models there: leonard$"):
+        runtime.load("homr", root=copy.parent)
+    with pytest.raises(KeyError, match=r"models there: homer, leonard, whipple$"):  # the repository's
+        runtime.load("homr")
+    with pytest.raises(GeneratedModelError, match=r"missing manifest.json.*make models"):  # the folder itself
+        runtime.GeneratedModel(tmp_path / "nothing")
 
 
 def test_stale_generated_files(monkeypatch):
