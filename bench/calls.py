@@ -91,6 +91,20 @@ def c_floor(model, fname: str, vals, calls: int) -> float | None:
     return float(out.stdout.split()[0]) * 1e-9
 
 
+def domain_check_rows(f, vals) -> list[tuple[str, float, float]]:
+    """Two calls with the same full parameter vector against two that alternate between two
+    valid vectors, so every call of the second pair runs the parameter-domain check."""
+    if f.in_names[-1] != "p":
+        return []
+    sig, pa = vals[:-1], vals[-1]
+    pb = pa.copy()
+    pb[f.model.param_names.index(f.model.param_names[0])] *= 1 + 1e-9  # still inside its domain
+    same = per_call(lambda: (f(*sig, pa), f(*sig, pa)), 10000) / 2
+    changed = per_call(lambda: (f(*sig, pa), f(*sig, pb)), 10000) / 2
+    return [("  same p every call (domain check skipped)", same, same),
+            ("  p changed every call (domain check runs)", changed, changed)]
+
+
 def bench(model_name: str, fname: str, samples: int) -> list[tuple[str, float, float]]:
     rng = np.random.default_rng(0)
     rows = []
@@ -105,6 +119,7 @@ def bench(model_name: str, fname: str, samples: int) -> list[tuple[str, float, f
     rows.append(("CasADi Function called with numpy", t, t))
     t = per_call(lambda: f_vm(*vals), 20000)
     rows.append(("runtime call (buffers, CasADi VM)", t, t))
+    rows += domain_check_rows(f_vm, vals)
     stacked = [np.tile(v, (samples, 1)) for v in vals]
     t = per_call(lambda: f_vm.batch(*stacked), 3) / samples
     rows.append((f"runtime batch, CasADi VM (N={samples})", float("nan"), t))
@@ -116,6 +131,7 @@ def bench(model_name: str, fname: str, samples: int) -> list[tuple[str, float, f
     f_lib = m_lib.function(fname)
     t = per_call(lambda: f_lib(*vals), 20000)
     rows.append(("runtime call (buffers, compiled C)", t, t))
+    rows += domain_check_rows(f_lib, vals)
     if f_lib.in_names[-1] == "p":
         t = per_call(lambda: f_lib(*vals[:-1]), 20000)
         rows.append(("  same, p omitted (defaults)", t, t))

@@ -293,6 +293,8 @@ class GeneratedFunction:
         self._one_vector = len(self.out_shapes) == 1 and self.out_shapes[0][1] == 1 and not self.out_scalar[0]
         self._p_custom = True  # parameter buffer not yet filled
         self._check_p = self._has_p and self.name != DOMAIN_FUNCTION
+        self._p_ok = b""  # bytes of the last parameter vector in the buffer that passed the domain check
+        self._domain_eval: Any = None  # the domain function bound to this function's parameter buffer
         self._sx: ca.Function | None = None
         self._lock = threading.Lock()  # the buffers are shared: one call at a time per function
         self._sig_shapes = self._flat_shapes[:self._nsig]
@@ -367,14 +369,26 @@ class GeneratedFunction:
                     self._p_custom = True
             if not math.isfinite(np.add.reduce(self._inall)):
                 self._report_nonfinite()
-            if self._check_p and p is not None:
-                self.model.check_params(bufs[-1])
+            if self._check_p and p is not None and bufs[-1].tobytes() != self._p_ok:
+                self._check_domain()
             self._eval()
             if self._one_vector:
                 return self._outbufs[0].copy()
             outs = [float(b[0]) if sc else _shape_out(b, s)
                     for b, s, sc in zip(self._outbufs, self.out_shapes, self.out_scalar)]
         return outs[0] if len(outs) == 1 else tuple(outs)
+
+    def _check_domain(self) -> None:
+        """The domain check of the parameter buffer, in place: the domain function reads it directly."""
+        if self._domain_eval is None:
+            dom = self.model._domain
+            self._domain_out = [np.zeros(int(np.prod(s))) for s in dom.out_shapes]
+            self._domain_buf, self._domain_eval = bind_buffers(dom.casadi, [self._inbufs[-1]], self._domain_out)
+        self._domain_eval()
+        if self._domain_out[0][0] != 1.0:
+            p = self._inbufs[-1].copy()
+            raise ParameterDomainError(f"model {self.model.name!r}: {self.model.domain_violations(p)}")
+        self._p_ok = self._inbufs[-1].tobytes()
 
     def _report_nonfinite(self) -> None:
         """Name the non-finite input; a sum that merely overflowed (all entries finite) is fine."""
