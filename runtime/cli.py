@@ -32,12 +32,15 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    study = available()[args.model]
+    studies = available()
+    if args.model not in studies:
+        return _fail(f"report: no study {args.model!r}; studies: {', '.join(studies)}")
+    study = studies[args.model]
     if args.only is not None and args.only not in study.parts:
         args.parser.error(f"--only for {study.name} must be one of {list(study.parts)}, got {args.only!r}")
     declared = {o.name for o in study.options}
-    given = {o.name: getattr(args, o.name) for o in _options(available())
-             if getattr(args, o.name) not in (None, False)}
+    given = {o.name: getattr(args, o.name) for o in _options(studies)  # 0 is a value, not "not given"
+             if getattr(args, o.name) is not None and getattr(args, o.name) is not False}
     foreign = sorted(set(given) - declared)
     if foreign:
         args.parser.error(f"{', '.join('--' + n for n in foreign)}: not an option of {study.name} "
@@ -133,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="reproduce a thesis: report.md, report.json and figures",
                        description="Registered studies: " + "; ".join(f"{s.name}: {s.title} (parts: "
                                                                      f"{', '.join(s.parts)})" for s in studies.values()))
-    p.add_argument("model", choices=list(studies), help="the study to run")
+    p.add_argument("model", metavar="{" + ",".join(studies) + "}", help="the study to run")
     p.add_argument("--quick", action="store_true", help="reduced grids and run counts (what `make demo` uses)")
     p.add_argument("--only", default=None, help="run one part of the study only")
     p.add_argument("--out", type=Path, default=None, help="output folder (default reports/<model>)")
@@ -163,6 +166,20 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _fail(message: str, status: int = 2) -> int:
+    """One line on stderr, and the exit status."""
+    print(f"eomc: error: {message}", file=sys.stderr)
+    return status
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; its errors about models and parameters are one line and a non-zero exit."""
+    from .model import GeneratedModelError, ParameterDomainError, UnknownModelError
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except UnknownModelError as exc:
+        return _fail(str(exc))
+    except (GeneratedModelError, ParameterDomainError) as exc:
+        return _fail(str(exc), 1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -91,3 +92,52 @@ def test_study_options_reach_only_the_studies_that_declare_them(tmp_path):
     res = run("-m", "runtime", "report", "homer", "--only", "robustness", "--runs", "31", "--out", str(tmp_path))
     assert res.returncode == 2 and "--runs 31: the robustness table has 30 combinations" in res.stderr
     assert not (tmp_path / "report.json").exists()
+
+
+# --------------------------------------------------------------------------- bad input, one line each
+@pytest.mark.parametrize("args, expect", [
+    (["info", "homr"], r"^eomc: error: no generated model 'homr' in .*generated; models there: homer, leonard, whipple$"),
+    (["report", "homr"], r"^eomc: error: report: no study 'homr'; studies: leonard, homer, mpc"),
+])
+def test_unknown_model_is_one_line_naming_the_models(capsys, args, expect):
+    from runtime import cli
+
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and re.match(expect, err.strip()), err
+
+
+def test_unknown_model_from_the_console_has_no_traceback():
+    res = run("-m", "runtime", "info", "homr")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().endswith("models there: homer, leonard, whipple")
+
+
+@pytest.mark.parametrize("option, value, says", [("--runs", "0", "must be at least 1, got 0"),
+                                                 ("--runs", "-30", "must be at least 1, got -30"),
+                                                 ("--runs", "3.5", "'3.5' is not an integer"),
+                                                 ("--workers", "0", "must be at least 1, got 0")])
+def test_counts_below_one_are_usage_errors(capsys, tmp_path, option, value, says):
+    from runtime import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["report", "homer", "--only", "robustness", option, value, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert f"argument {option}: {says}" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing ran
+
+
+def test_bad_parameters_and_stale_models_exit_non_zero(capsys, monkeypatch):
+    from runtime import cli, demo
+
+    def summary(model):
+        model.param_vector({"m1": -1.0})
+
+    monkeypatch.setattr(demo, "summary", summary)
+    assert cli.main(["info", "homer"]) == 1
+    assert "parameter 'm1' = -1 kg lies outside its domain (0, inf)" in capsys.readouterr().err
+    import runtime.model as rm
+
+    monkeypatch.setattr(rm, "derive_sources_hash", lambda *a: "0" * 64)
+    assert cli.main(["info", "homer"]) == 1
+    assert "stale" in capsys.readouterr().err

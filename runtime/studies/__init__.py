@@ -10,6 +10,8 @@ and where the chunks run, :mod:`runtime.parallel`).
 
 from __future__ import annotations
 
+import argparse
+
 import importlib
 import pkgutil
 from collections.abc import Callable
@@ -55,11 +57,22 @@ class OptionError(ValueError):
     """A study option has a value the study cannot use (the CLI shows it as a usage error)."""
 
 
+def positive_int(text: str) -> int:
+    """An integer >= 1 from the command line (an ``argparse`` type: bad text is a usage error)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
 PARALLEL_OPTIONS = (
-    Option("runs", "total Monte Carlo runs over the study's table (split evenly over its cells)", int,
+    Option("runs", "total Monte Carlo runs over the study's table (split evenly over its cells)", positive_int,
            metavar="N"),
     Option("workers", "run the chunks on a Dask LocalCluster of N worker processes "
-           "(pip install 'eomc[dask]')", int, metavar="N"),
+           "(pip install 'eomc[dask]')", positive_int, metavar="N"),
     Option("scheduler", "run the chunks on the running Dask scheduler at ADDRESS (tcp://host:8786)",
            metavar="ADDRESS"),
     Option("resume", "continue from the finished chunks an interrupted run left in the output folder",
