@@ -11,7 +11,6 @@ and where the chunks run, :mod:`runtime.parallel`).
 from __future__ import annotations
 
 import argparse
-
 import importlib
 import pkgutil
 from collections.abc import Callable
