@@ -587,6 +587,7 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
     todo = chunks(n_runs, chunk_size)
     done = store.load(todo) if store is not None else {}
     left = [c for c in todo if c not in done]
+    results = list(done.values())  # every arrival kept: a chunk delivered twice fails the merge
     bar = _progress(len(todo), len(done), label, progress)
     t0, runs_now = time.perf_counter(), 0
 
@@ -604,6 +605,7 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
                 raise _narrow(lambda sub: task(shared, sub, prepare(sub)), describe, chunk, err) from err
             res = ChunkResult.of(chunk, values)
             done[chunk] = res
+            results.append(res)
             if store is not None:
                 store.save(res)
             runs_now += len(chunk)
@@ -618,7 +620,7 @@ def run_chunks(task: Task, n_runs: int, *, chunk_size: int, shared: Any = None,
         raise
     finally:
         bar.close()
-    out = merge(list(done.values()), n_runs)
+    out = merge(results, n_runs)
     out.computed, out.seconds = len(left), time.perf_counter() - t0
     return out
 

@@ -180,13 +180,37 @@ def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
             os.kill(pid, signal.SIGKILL)  # it has already started its next chunk
             killed.append(pid)
 
-    out = study(cluster2, task=tasks.slow_walk, chunk_size=5, shared=sh, on_result=kill_the_sender)
+    arrived: dict[int, int] = {}
+
+    def count_and_kill(res):
+        arrived[res.chunk.start] = arrived.get(res.chunk.start, 0) + 1
+        kill_the_sender(res)
+
+    out = study(cluster2, task=tasks.slow_walk, chunk_size=5, shared=sh, on_result=count_and_kill)
     ref = study(shared=tasks.shared())
     assert all(np.array_equal(out[k], ref[k]) for k in ("peak", "final", "index"))
     starts = [p.name.split("-") for p in tmp_path.iterdir()]
     on_killed = {int(c) for c, pid in starts if int(pid) == killed[0]}
     finished_elsewhere = {int(c) for c, pid in zip(out["index"][::5], out["pid"][::5]) if pid != killed[0]}
     assert on_killed & finished_elsewhere, "no chunk was running on the killed worker"
+    ran = {c: sum(int(s) == c for s, _ in starts) for c in range(0, N, 5)}
+    assert all(n >= 1 for n in ran.values()) and any(ran[c] >= 2 for c in on_killed & finished_elsewhere)
+    assert arrived == {c: 1 for c in range(0, N, 5)}  # started twice, delivered and merged once
+
+
+class _Twice(par.InProcess):
+    """An executor that delivers one chunk twice (as a lost result resent by a cluster might)."""
+
+    def imap(self, task, shared, jobs, window=None):
+        for chunk, values, err in super().imap(task, shared, jobs, window):
+            yield chunk, values, err
+            if chunk.start == 14:
+                yield chunk, values, err
+
+
+def test_a_chunk_delivered_twice_fails_the_merge():
+    with pytest.raises(ValueError, match=r"merge: 7 run\(s\) counted more than once: 14\.\.20"):
+        study(_Twice())
 
 
 def test_a_failing_run_on_a_worker_is_named(cluster2):
