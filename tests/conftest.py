@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import functools
+import os
 
 import pytest
+
+from . import toolchain
+
+
+def pytest_configure(config) -> None:
+    """Fail early without a C toolchain, unless the run opted out explicitly."""
+    absent = toolchain.missing()
+    if absent and os.environ.get(toolchain.OPT_OUT) != "1":
+        raise pytest.UsageError(toolchain.message(absent))
 
 
 @functools.cache

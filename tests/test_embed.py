@@ -8,7 +8,6 @@ parameters).
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -17,10 +16,10 @@ import pytest
 
 import runtime
 from tests.oracles import homer_thesis as ho
+from tests.toolchain import needs_c
 
 EMBED = Path(__file__).resolve().parent.parent / "examples" / "embed"
-pytestmark = pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None,
-                                reason="needs gcc and make")
+pytestmark = needs_c
 
 
 @pytest.fixture(scope="module")

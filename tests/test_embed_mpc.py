@@ -40,6 +40,7 @@ from runtime.mpc import LTVMPC, MPCSettings, rk4_step, run_closed_loop, status_n
 from runtime.mpc_export import export_c
 from runtime.studies import mpc as S
 from runtime.studies.homer.setup import LIMITS
+from tests.toolchain import needs_c
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "embed_mpc"
@@ -48,8 +49,7 @@ CFLAGS = "-O2 -std=c99 -Wall -Werror"
 # contraction into FMA, no reassociation), so the comparison does not depend on it
 REPLAY_CFLAGS = "-O0 -std=c99 -Wall -Werror"
 HORIZON, STEPS = 50, 60  # the lane change runs from 2 s to 5 s; 60 steps = 12 s
-pytestmark = pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None,
-                                reason="needs gcc and make")
+pytestmark = needs_c
 
 
 def solver_tolerance(mpc: LTVMPC) -> tuple[float, float]:

@@ -26,6 +26,7 @@ from runtime.mpc import (
     rk4_step,
     run_closed_loop,
 )
+from tests.toolchain import needs_c
 
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 TIGHT = dict(eps_abs=1e-11, eps_rel=1e-11, polish=True, max_iter=50000)
@@ -496,8 +497,8 @@ def test_bad_step_arguments_raise():
                                                                 R=np.eye(1)))
 
 
+@needs_c
 def test_jit_matches_virtual_machine():
-    pytest.importorskip("shutil").which("gcc") or pytest.skip("no C compiler")
     f, N = unicycle(), 6
     base = dict(horizon=N, Ts=0.1, Q=np.eye(3), R=np.eye(2))
     vm, jit = LTVMPC(f, MPCSettings(**base)), LTVMPC(f, MPCSettings(**base, jit=True))
