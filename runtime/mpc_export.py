@@ -27,7 +27,7 @@ OSQP installed (only libc and libm):
 ``mpc_replay.c``, ``Makefile``
     ``make`` builds ``libmpc.a``; ``make mpc_replay`` a tool that reads states and
     references from standard input, prints each step's input, status and time, and counts
-    the heap allocations made inside ``mpc_step`` (``-Wl,--wrap=malloc``; GNU ld).
+    the heap allocations made inside ``mpc_step`` (``-Wl,--wrap=malloc`` and the other allocators; GNU ld).
     ``make CPPFLAGS=-DMPC_PROFILE`` builds both with per-step phase times in ``mpc_info``
     (linearization, OSQP data update with its refactorization, OSQP solve; POSIX
     ``clock_gettime``), which show where a step's time goes on the target machine.

@@ -253,14 +253,36 @@ def test_max_iterations_fall_back_as_python(tmp_path):
     assert allocs == 0
 
 
-def test_controller_library_references_no_allocator(lane_change):
-    """No malloc/calloc/realloc/free anywhere in libmpc.a (OSQP's embedded code included)."""
-    *_, build = lane_change
-    nm = subprocess.run(["nm", "-u", str(build / "controller" / "libmpc.a")], capture_output=True,
-                        text=True)
+ALLOCATORS = {"malloc", "calloc", "realloc", "aligned_alloc", "posix_memalign", "free"}
+
+
+def _allocators_referenced(lib: Path) -> set[str]:
+    nm = subprocess.run(["nm", "-u", str(lib)], capture_output=True, text=True)
     assert nm.returncode == 0, nm.stderr
-    undefined = {l.split()[-1] for l in nm.stdout.splitlines() if l.strip() and ":" not in l}
-    assert not undefined & {"malloc", "calloc", "realloc", "free"}, undefined
+    return {l.split()[-1] for l in nm.stdout.splitlines() if l.strip() and ":" not in l} & ALLOCATORS
+
+
+def test_controller_library_references_no_allocator(lane_change):
+    """No heap allocator anywhere in libmpc.a (OSQP's embedded code included)."""
+    *_, build = lane_change
+    assert _allocators_referenced(build / "controller" / "libmpc.a") == set()
+
+
+def test_the_allocation_checks_catch_an_allocating_controller(lane_change, tmp_path):
+    """Built with -DMPC_TEST_ALLOCATE (tests only), every step calls malloc, calloc, realloc,
+    aligned_alloc and posix_memalign once: the replay tool counts 5 per step (a counter blind
+    to one of them would say 4), and nm finds them all in the library."""
+    lines, _, _, ref, build = lane_change
+    z = np.array([[float(v) for v in l.split()[3:8]] for l in lines[:3]])
+    text = "\n".join(" ".join(repr(float(v)) for v in np.concatenate(
+        [z[k], ref.x[k:k + HORIZON + 1].ravel(), ref.u[k:k + HORIZON].ravel()])) for k in range(3))
+    folder = tmp_path / "allocating"
+    shutil.copytree(build / "controller", folder)
+    tool = _build(folder, cppflags="-DMPC_TEST_ALLOCATE")
+    res = subprocess.run([str(tool)], input=text, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == f"allocations {5 * 3}"
+    assert _allocators_referenced(folder / "libmpc.a") == ALLOCATORS
 
 
 def test_export_refuses_unset_controller_and_foreign_folder(tmp_path):

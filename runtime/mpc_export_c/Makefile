@@ -35,7 +35,7 @@ libmpc.a: $(OBJS)
 
 mpc_replay: mpc_replay.c mpc.h libmpc.a $(FLAGS_STAMP)
 	$(CC) $(CPPFLAGS) $(CFLAGS) -I. -o $@ mpc_replay.c libmpc.a -lm \
-	  -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc
+	  -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=aligned_alloc,--wrap=posix_memalign
 
 clean:
 	rm -f $(OBJS) libmpc.a mpc_replay $(FLAGS_STAMP)

@@ -20,6 +20,24 @@
 #include "mpc_qp_workspace.h"
 #include "mpc_data.h" /* last: its short macro names stay out of the other headers */
 
+#ifdef MPC_TEST_ALLOCATE
+/* Tests only (never in a real build): every step calls each heap allocator once, so a test can
+ * prove that the replay tool's allocation counter sees malloc, calloc, realloc, aligned_alloc
+ * and posix_memalign. Declared here: -std=c99 headers leave the last two out. */
+#include <stdlib.h>
+void *aligned_alloc(size_t alignment, size_t size);
+int posix_memalign(void **block, size_t alignment, size_t size);
+static void *volatile test_block; /* volatile: the compiler may not drop an unused allocation */
+static void test_allocate(void) {
+    void *p = NULL;
+    test_block = malloc(16);
+    free(test_block = realloc(test_block, 32)); /* realloc(NULL, n) would be folded into malloc */
+    free(test_block = calloc(2, 8));
+    free(test_block = aligned_alloc(16, 16));
+    if (posix_memalign(&p, 16, 16) == 0) free(test_block = p);
+}
+#endif
+
 #define ONE(n) ((n) > 0 ? (n) : 1)
 #define SOLVER (&mpc_qp_solver)
 
@@ -203,6 +221,9 @@ static int solve(mpc_info *info, double *u) {
 }
 
 int mpc_step(const double *x, const double *ref, double *u, mpc_info *info) {
+#ifdef MPC_TEST_ALLOCATE
+    test_allocate();
+#endif
     mpc_info scratch;
     if (!info) info = &scratch;
     memset(info, 0, sizeof *info);

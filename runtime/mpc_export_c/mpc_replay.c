@@ -10,8 +10,9 @@
  *
  * (%.17g; ns: wall time of mpc_step, CLOCK_MONOTONIC; the phase times of mpc_info, 0 unless
  * the controller was compiled with -DMPC_PROFILE), then "steps K" and
- * "allocations A": malloc/calloc/realloc calls made inside mpc_step (the program is linked
- * with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc). Exit status 2 on a truncated step.
+ * "allocations A": malloc/calloc/realloc/aligned_alloc/posix_memalign calls made inside
+ * mpc_step (the program is linked with -Wl,--wrap=malloc,... for each). Exit status 2 on a
+ * truncated step.
  */
 #ifndef _POSIX_C_SOURCE
 #define _POSIX_C_SOURCE 199309L /* clock_gettime */
@@ -34,6 +35,16 @@ void *__wrap_calloc(size_t n, size_t size) {
     return __real_calloc(n, size);
 }
 void *__wrap_realloc(void *p, size_t n) { allocations += in_step; return __real_realloc(p, n); }
+void *__real_aligned_alloc(size_t alignment, size_t n);
+int __real_posix_memalign(void **p, size_t alignment, size_t n);
+void *__wrap_aligned_alloc(size_t alignment, size_t n) {
+    allocations += in_step;
+    return __real_aligned_alloc(alignment, n);
+}
+int __wrap_posix_memalign(void **p, size_t alignment, size_t n) {
+    allocations += in_step;
+    return __real_posix_memalign(p, alignment, n);
+}
 
 static double values[MPC_NX + MPC_REF_SIZE];
 
