@@ -6,21 +6,23 @@
 * The generic replay tool of an export feeds the Python run's states and references to
   ``mpc_step``: HOMER's circle with the voltage rows, the infeasible and the max-iterations
   cases (fallbacks and statuses as in Python), a rejected non-finite input; no heap
-  allocation inside ``mpc_step`` (counted through ``-Wl,--wrap=malloc``) and none referenced
-  by the controller library at all (``nm``).
+  allocation inside ``mpc_step`` (every allocator counted through ``-Wl,--wrap``) and none
+  referenced by the controller library at all (``nm``); a build that allocates on purpose
+  proves both checks fail.
 
-Solver tolerance. Both sides run OSQP's same iterations (asserted: equal status and
-iteration count at every step), so they agree far better than OSQP promises, but the bound
-the comparison uses is what OSQP certifies for one accepted solution: with the fixed
-equilibration (``z = D zh``, cost factor ``c``) OSQP stops when the dual residual of the
-equilibrated QP is below ``eps_d = eps_abs + eps_rel * max(1, |qh|_inf)``; along an input
-``u_i`` the equilibrated objective has curvature at least ``2 c D_i^2 lambda_min(R)``, so
-``|u_i - u_i*| <= eps_d / (2 c D_i lambda_min(R))`` and two accepted solutions differ by at
-most twice that. States: each period the plant moves by at most ``|B|_inf`` times the input
-difference (``B`` the stage input matrices), summed over the run (no credit taken for the
-closed loop's contraction). Taking the same iterations, the two runs differ only by the
-rounding of the same operations; the lane change also asserts that they agree to half the
-digits of a double (``sqrt(machine eps)`` of each signal's scale).
+Rounding tolerance. Both sides run OSQP's same iterations (asserted: equal status and
+iteration count at every step), so only rounding separates them: the same operations in
+another order (CasADi's virtual machine against its generated C, numpy against C loops).
+Each ADMM iteration solves OSQP's KKT system K = [[P_h + sigma I, A_h^T], [A_h, -diag(1/rho)]]
+of the equilibrated problem by an LDL^T factorization, whose backward error is at most
+``n eps`` relative (``n`` its dimension; Higham's ``gamma_n``), hence a forward error of at
+most ``kappa(K) n eps`` relative; the iteration is nonexpansive, so these add up at most
+linearly over the step's iterations. The inputs must agree to ``iterations kappa(K) n eps``
+of their scale (1e-10 to 3e-7 of it in these tests, where OSQP's eps would allow volts;
+they differ by 50 to 1e4 times less). The lane change also holds them to half the digits of
+a double.
+States: each period the plant moves by at most ``|B|_inf`` times the input difference (``B``
+the stage input matrices), summed over the run.
 """
 
 from __future__ import annotations
@@ -52,15 +54,20 @@ HORIZON, STEPS = 50, 60  # the lane change runs from 2 s to 5 s; 60 steps = 12 s
 pytestmark = needs_c
 
 
-def solver_tolerance(mpc: LTVMPC) -> tuple[float, float]:
-    """``(tol_u, tol_x_per_step)`` from OSQP's eps settings (module docstring)."""
-    s, L = mpc.settings, mpc.layout
-    c = mpc._cD[0] / mpc._D[0]
-    D_u = mpc._D[L.ucol:].min()
-    eps_d = s.eps_abs + s.eps_rel * max(1.0, np.abs(mpc._qh).max())
-    tol_u = 2.0 * eps_d / (2.0 * c * D_u * np.linalg.eigvalsh(s.R).min())
-    B = mpc.current_stage_data().B
-    return tol_u, tol_u * np.abs(B).sum(axis=2).max()
+def rounding_tolerance(mpc: LTVMPC, iterations: int, scale: float) -> float:
+    """``|u_C - u_Python|`` bound for steps of at most ``iterations`` OSQP iterations on inputs of
+    size ``scale`` (module docstring), from OSQP's KKT matrix of the set-up problem."""
+    Ph, Ah = mpc._Ph.toarray(), mpc._Ah.toarray()
+    Ph = np.triu(Ph) + np.triu(Ph, 1).T  # OSQP holds the upper triangle
+    opts = {"rho": 0.1, "sigma": 1e-6, **mpc.settings.osqp_options}
+    rho = np.where(np.isclose(mpc._lh, mpc._uh), 1e3, 1.0) * opts["rho"]  # OSQP's equality rows
+    K = np.block([[Ph + opts["sigma"] * np.eye(Ph.shape[0]), Ah.T], [Ah, -np.diag(1.0 / rho)]])
+    return max(iterations, 1) * np.linalg.cond(K) * K.shape[0] * np.finfo(float).eps * scale
+
+
+def stage_input_gain(mpc: LTVMPC) -> float:
+    """``|B|_inf`` over the horizon's stages: how far one period moves the state per unit input."""
+    return float(np.abs(mpc.current_stage_data().B).sum(axis=2).max())
 
 
 def _build(folder: Path, target: str = "mpc_replay", cppflags: str = "") -> Path:
@@ -118,11 +125,11 @@ def test_example_matches_python_controller(lane_change):
     assert [r[10] for r in rows[:-1]] == py.status
     assert [int(r[11]) for r in rows[:-1]] == py.extra["iterations"].tolist()  # the same OSQP path
     assert not py.fallback.any() and all(r[12] == "0" for r in rows[:-1])
-    tol_u, tol_x = solver_tolerance(mpc)
-    assert tol_u < 5.0  # the bound means something against +-24 V
+    tol_u = rounding_tolerance(mpc, int(py.extra["iterations"].max()), np.abs(py.u).max())
+    assert tol_u < 1e-6 * np.abs(py.u).max()  # rounding, not OSQP's eps (volts against +-24 V)
     np.testing.assert_allclose(u, py.u, rtol=0, atol=tol_u)
-    np.testing.assert_allclose(z, py.x, rtol=0, atol=tol_x * STEPS)
-    # with the same iterations only rounding separates the runs: half the double digits
+    np.testing.assert_allclose(z, py.x, rtol=0, atol=tol_u * stage_input_gain(mpc) * STEPS)
+    # and to half the digits of a double, of each signal's scale (tighter here than the bound)
     half = np.sqrt(np.finfo(float).eps)
     assert np.all(np.abs(u - py.u) <= half * np.abs(py.u).max(axis=0))
     assert np.all(np.abs(z - py.x) <= half * np.maximum(np.abs(py.x).max(axis=0), 1.0))
@@ -170,9 +177,11 @@ def _python_steps(make_mpc, X, xr, ur):
     return np.array(u), info
 
 
-def _assert_same_steps(u_c, info_c, u_py, info_py, tol_u):
+def _assert_same_steps(u_c, info_c, u_py, info_py, mpc: LTVMPC | None):
+    """Same statuses, iterations and fallbacks; inputs equal to rounding (exactly without ``mpc``)."""
     assert [(int(r[1]), int(r[2]), int(r[3])) for r in info_c] == info_py
     assert [int(r[0]) for r in info_c] == [f for _, _, f in info_py]  # return: 1 = fallback
+    tol_u = 0.0 if mpc is None else rounding_tolerance(mpc, max(i for _, i, _ in info_py), np.abs(u_py).max())
     np.testing.assert_allclose(u_c, u_py, rtol=0, atol=tol_u)
 
 
@@ -192,7 +201,7 @@ def test_homer_voltage_rows_replay(tmp_path):
     mpc = make()
     u_c, info_c, allocs = _replay(mpc, tmp_path / "homer", py.x[:n], ref.x, ref.u)
     info_py = list(zip(py.extra["status_val"].tolist(), py.extra["iterations"].tolist(), py.fallback.astype(int)))
-    _assert_same_steps(u_c, info_c, py.u, info_py, solver_tolerance(mpc)[0])
+    _assert_same_steps(u_c, info_c, py.u, info_py, mpc)
     volts = np.array([np.asarray(hf.voltage(x, u)).ravel() for x, u in zip(py.x, py.u)])
     assert np.abs(volts).max() > hf.V_max - 1e-3  # the constraint rows were active
     assert allocs == 0
@@ -235,7 +244,7 @@ def test_infeasible_steps_fall_back_as_python(tmp_path):
     fb = [k for k, (_, _, f) in enumerate(info_py) if f]
     assert len(fb) >= horizon  # beyond the plan's moves: the reference input
     assert np.isclose(u_py[fb[-1]][0], 0.3)
-    _assert_same_steps(u_c, info_c, np.array(u_py), info_py, 1e-9 + solver_tolerance(mpc)[0])
+    _assert_same_steps(u_c, info_c, np.array(u_py), info_py, mpc)
     assert allocs == 0
 
 
@@ -249,7 +258,7 @@ def test_max_iterations_fall_back_as_python(tmp_path):
     assert all(s == 7 and f == 1 for s, _, f in info_py)  # OSQP_MAX_ITER_REACHED
     np.testing.assert_array_equal(u_py, 1.0)
     u_c, info_c, allocs = _replay(_double_integrator(**kw), tmp_path / "maxit", X, xr, ur)
-    _assert_same_steps(u_c, info_c, u_py, info_py, 0.0)
+    _assert_same_steps(u_c, info_c, u_py, info_py, None)  # every step falls back: exactly the clipped u_ref
     assert allocs == 0
 
 
@@ -312,7 +321,7 @@ def test_other_settings_replay(tmp_path):
     assert all(f == 0 for _, _, f in info_py)
     mpc = _double_integrator(**kw)
     u_c, info_c, allocs = _replay(mpc, tmp_path / "other", X, xr, ur)
-    _assert_same_steps(u_c, info_c, u_py, info_py, solver_tolerance(mpc)[0])
+    _assert_same_steps(u_c, info_c, u_py, info_py, mpc)
     assert allocs == 0
 
 
@@ -335,8 +344,7 @@ def test_zoh_range_guard_is_reported(lane_change, leonard):
             info_py.append((mpc.last_status, mpc.last_iterations, int(mpc.last_fallback)))
     assert flags == [0, 1, 0] and mpc.stats.expm_norm_exceeded == 1
     u_c = np.array([[float(v) for v in line.split()[:2]] for line in out])
-    _assert_same_steps(u_c, [line.split()[2:] for line in out], np.array(u_py), info_py,
-                       solver_tolerance(mpc)[0])
+    _assert_same_steps(u_c, [line.split()[2:] for line in out], np.array(u_py), info_py, mpc)
 
 
 def test_profiled_build_times_its_phases(lane_change, tmp_path):
