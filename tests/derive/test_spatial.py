@@ -27,7 +27,7 @@ def disc(holonomic: bool = False, products: bool = False, linearize: bool = Fals
     r = md.parameter("r", 0.3, "m", "radius")
     m = md.parameter("m", 2.0, "kg", "mass")
     g = md.parameter("g", 9.81, "m/s^2", "gravity")
-    A = md.parameter("A", 0.05, "kg m^2", "diametral moment of inertia")
+    A = md.parameter("A", 0.06, "kg m^2", "diametral moment of inertia (C <= 2 A: a physical wheel)")
     C = md.parameter("C", 0.11, "kg m^2", "axial moment of inertia")
     v = md.parameter("v", 2.0, "m/s", "nominal rolling speed")
     if holonomic:
@@ -118,7 +118,7 @@ def test_linearized_disc_has_the_closed_form_critical_speed(tmp_path, holonomic)
     md = disc(holonomic, linearize=True)
     write(derive(md, samples=20), tmp_path)
     model = runtime.load(md.name, root=tmp_path)
-    p = {"r": 0.3, "m": 2.0, "g": 9.81, "A": 0.05, "C": 0.11}
+    p = {"r": 0.3, "m": 2.0, "g": 9.81, "A": 0.06, "C": 0.11}
     v_c = p["r"] * math.sqrt(p["A"] * p["m"] * p["g"] * p["r"] / (p["C"] * (p["C"] + p["m"] * p["r"] ** 2)))
     for factor, stable in ((1.02, True), (0.98, False)):
         F, _ = model.linear_model(p={**p, "v": factor * v_c})
