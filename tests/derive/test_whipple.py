@@ -59,10 +59,23 @@ def test_self_stable_speed_range(bike):
     assert capsize == pytest.approx(oracle.CAPSIZE_SPEED, rel=1e-8, abs=0)
 
 
+def _physical(p: dict) -> bool:
+    """Every body's inertia (the paper's axes) positive semi-definite with the triangle inequality."""
+    tensors = [np.diag([p["I_Rxx"], p["I_Ryy"], p["I_Rxx"]]), np.diag([p["I_Fxx"], p["I_Fyy"], p["I_Fxx"]])]
+    tensors += [np.array([[p[f"I_{b}xx"], 0, p[f"I_{b}xz"]], [0, p[f"I_{b}yy"], 0], [p[f"I_{b}xz"], 0, p[f"I_{b}zz"]]])
+                for b in "BH"]
+    moments = [np.linalg.eigvalsh(t) for t in tensors]
+    return all(e[0] >= 0 and e[2] <= e[0] + e[1] for e in moments)
+
+
 def _perturbed(rng) -> dict:
-    p = {k: v * rng.uniform(0.8, 1.2) for k, v in oracle.BENCHMARK.items()}
-    p["I_Bxz"], p["I_Hxz"] = rng.uniform(-1.0, 2.5), rng.uniform(-0.02, 0.01)  # either sign
-    return p
+    """Benchmark parameters moved by up to 20 % each (products of inertia of either sign), drawn
+    again until every body is one a mass distribution can have (the runtime refuses others)."""
+    while True:
+        p = {k: v * rng.uniform(0.8, 1.2) for k, v in oracle.BENCHMARK.items()}
+        p["I_Bxz"], p["I_Hxz"] = rng.uniform(-1.0, 2.5), rng.uniform(-0.02, 0.01)  # either sign
+        if _physical(p):
+            return p
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
