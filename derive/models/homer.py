@@ -31,7 +31,7 @@ def build() -> Model:
     J = P("J", 0.190625, "kg m^2", "caster inertia about its pivot (brick 0.25 x 0.30 m)", "positive")
     R = P("R", 0.50, "m", "pivot radius", "positive")
     rho = P("rho", 0.0635, "m", "caster trail (pivot to axle midpoint)", "nonnegative")
-    d = P("d", 0.1016, "m", "half wheel spacing", "positive")
+    d = P("d", 0.1016, "m", "half wheel spacing (0: one wheel per caster)", "nonnegative")
     r = P("r", 0.0762, "m", "wheel radius (motor model only)", "positive")
     phis = [P(f"phi{i + 1}", val, "rad", f"angular position of pivot {i + 1} in the body frame")
             for i, val in enumerate((0.0, 2 * math.pi / 3, 4 * math.pi / 3))]

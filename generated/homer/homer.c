@@ -16785,7 +16785,7 @@ static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw
   a11=(a11==a00);
   a04=(a04&&a11);
   a11=arg[0]? arg[0][6] : 0;
-  a12=(a01<a11);
+  a12=(a01<=a11);
   a12=(a12==a00);
   a04=(a04&&a12);
   a12=arg[0]? arg[0][7] : 0;
