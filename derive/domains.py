@@ -30,7 +30,7 @@ from itertools import combinations
 import casadi as ca
 import sympy as sp
 
-from .model import INERTIA_TOL, Model, domain_text, is_planar_inertia
+from .model import INERTIA_TOL, Model, Parameter, domain_text, is_planar_inertia
 from .sym2casadi import SympyToCasADi
 
 FUNCTION = "parameter_domain"
@@ -102,7 +102,7 @@ def manifest_entry(margins: list[Margin], bodies: list[str]) -> dict:
     return {"function": FUNCTION, "margins": [mg.entry() for mg in margins], "inertia_bodies": bodies}
 
 
-def parameter_entry(par) -> dict:
+def parameter_entry(par: Parameter) -> dict:
     """A parameter's manifest entry: name, default, unit, doc and domain (interval notation)."""
     return {"name": par.name, "default": par.default, "unit": par.unit, "doc": par.doc,
             "domain": domain_text(par.domain)}
