@@ -19,7 +19,7 @@ from pathlib import Path
 import casadi as ca
 import sympy as sp
 
-from . import codegen, laws, partition
+from . import codegen, domains, laws, partition
 from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
@@ -42,6 +42,7 @@ ROUTES = {
     "lagrange": "Lagrange's equations (energy derivatives by AD; KKT system solved by the Schur complement)",
     "kane": "Kane's reduced equations (independent speeds)",
     "kinematics": "the model's kinematics (no dynamics)",
+    "parameters": "the model's declared parameter domains (no dynamics)",
     "articulated_body": "articulated-body algorithm on the kinematic tree, constraints by the Schur complement",
     "composite_rigid_body": "composite-rigid-body algorithm on the kinematic tree",
     "recursive_newton_euler": "recursive Newton-Euler on the kinematic tree",
@@ -141,6 +142,10 @@ def build_functions(d: Derivation) -> list[Emitted]:
     if "torque" in d.linear and d.linear["torque"].outputs:
         lin = d.linear["torque"]
         add("output_matrix", [("p", p)], list(lin.outputs.items()), "Linearized output matrices per sensor set.")
+    dom, _, _ = domains.build(md, p)
+    out.append(Emitted(dom, "Parameter domains: inside = 1 when every margin holds (>= 0, > 0 where strict: "
+                            "parameter bounds, body masses, physical inertias); the bodies' inertias side by side.",
+                       "parameters"))
     for alias, target in md.aliases.items():
         f = next(e.function for e in out if e.function.name() == target)
         ins = [(f.name_in(i), _sym_like(f, i)) for i in range(f.n_in())]
@@ -325,7 +330,8 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
            if md.partition is not None else {}),
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
            if md.holonomic_constraints else {}),
-        "parameters": [{"name": p.name, "default": p.default, "unit": p.unit, "doc": p.doc} for p in md.parameters],
+        "parameters": [domains.parameter_entry(p) for p in md.parameters],
+        "parameter_domain": domains.manifest_entry(*domains.build(md, ca.SX.sym("p", len(md.parameters)))[1:]),
         **({"joints": md.joint_info} if md.joint_info else {}),
         "functions": [{"name": e.function.name(), "doc": e.doc,
                        "inputs": [sig(e.function, i, False) for i in range(e.function.n_in())],

@@ -25,5 +25,6 @@
 #include "control_gram.h"
 #include "motor_voltage.h"
 #include "limit_forces.h"
+#include "parameter_domain.h"
 
 #endif /* HOMER_H */

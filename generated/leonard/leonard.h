@@ -24,6 +24,7 @@
 #include "linear_model_motor.h"
 #include "nominal_input_motor.h"
 #include "output_matrix.h"
+#include "parameter_domain.h"
 #include "constraint_force.h"
 
 #endif /* LEONARD_H */

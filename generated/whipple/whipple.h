@@ -20,5 +20,6 @@
 #include "linear_model.h"
 #include "nominal_input.h"
 #include "benchmark_matrices.h"
+#include "parameter_domain.h"
 
 #endif /* WHIPPLE_H */

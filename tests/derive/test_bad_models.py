@@ -106,3 +106,27 @@ def test_derivation_validates_once(monkeypatch):
     monkeypatch.setattr(M, "validate", lambda self: (calls.append(self.name), original(self))[1])
     derive(load_model("leonard"), samples=20)
     assert calls == ["leonard"]
+
+
+def test_default_outside_its_domain_is_named():
+    md = cart()
+    md.parameter("c", -0.2, "N s/m", "drag coefficient", domain="nonnegative")
+    with pytest.raises(ModelError, match=r"model 'cart': parameter 'c' default -0.2 N s/m lies outside its domain "
+                                         r"\[0, inf\)"):
+        md.validate()
+    md = cart()
+    md.parameter("e", 1.5, "1", "restitution", domain=(0, 1))
+    with pytest.raises(ModelError, match=r"parameter 'e' default 1.5 1 lies outside its domain \[0, 1\]"):
+        md.validate()
+    md = cart()
+    md.parameter("e", 0.0, "1", "efficiency", domain=sp.Interval.Lopen(0, 1))
+    with pytest.raises(ModelError, match=r"parameter 'e' default 0 1 lies outside its domain \(0, 1\]"):
+        md.validate()
+
+
+def test_unknown_domain_is_refused():
+    with pytest.raises(ModelError, match=r"model 'cart': parameter 'c': parameter domain 'postive' is not one of "
+                                         r"real, positive, nonnegative"):
+        cart().parameter("c", 1.0, "N s/m", "drag", domain="postive")
+    with pytest.raises(ModelError, match=r"must be an interval of the reals"):
+        cart().parameter("c", 1.0, "N s/m", "drag", domain=sp.FiniteSet(1, 2))

@@ -27,7 +27,7 @@ def disc(holonomic: bool = False, products: bool = False, linearize: bool = Fals
     r = md.parameter("r", 0.3, "m", "radius")
     m = md.parameter("m", 2.0, "kg", "mass")
     g = md.parameter("g", 9.81, "m/s^2", "gravity")
-    A = md.parameter("A", 0.05, "kg m^2", "diametral moment of inertia")
+    A = md.parameter("A", 0.06, "kg m^2", "diametral moment of inertia (C <= 2 A: a physical wheel)")
     C = md.parameter("C", 0.11, "kg m^2", "axial moment of inertia")
     v = md.parameter("v", 2.0, "m/s", "nominal rolling speed")
     if holonomic:
@@ -118,7 +118,7 @@ def test_linearized_disc_has_the_closed_form_critical_speed(tmp_path, holonomic)
     md = disc(holonomic, linearize=True)
     write(derive(md, samples=20), tmp_path)
     model = runtime.load(md.name, root=tmp_path)
-    p = {"r": 0.3, "m": 2.0, "g": 9.81, "A": 0.05, "C": 0.11}
+    p = {"r": 0.3, "m": 2.0, "g": 9.81, "A": 0.06, "C": 0.11}
     v_c = p["r"] * math.sqrt(p["A"] * p["m"] * p["g"] * p["r"] / (p["C"] * (p["C"] + p["m"] * p["r"] ** 2)))
     for factor, stable in ((1.02, True), (0.98, False)):
         F, _ = model.linear_model(p={**p, "v": factor * v_c})
@@ -149,14 +149,27 @@ def test_gravity_declared_twice():
         md.gravity(9.81 * md.frame.z)
 
 
-def test_inertia_not_positive_definite():
+@pytest.mark.parametrize("moments, products", [((1.0, 1.0, 1.0), (0, 0, 2.0)),  # not positive semi-definite
+                                                ((1.0, 1.0, 2.5), (0, 0, 0)),  # positive, but 1 + 1 < 2.5
+                                                ((0.5, 1.0, 2.0), (0, 0.3, 0))])  # the same, turned by a product
+def test_inertia_no_mass_distribution_has(moments, products):
     md = Model("bad_inertia")
     (a,) = md.coordinates("a")
     N, O = md.inertial_frame("N")
     B = N.orientnew("B", "Axis", [a, N.z])
-    md.body("plate", O, B, 1.0, inertia_dyadic=inertia(B, 1.0, 1.0, 1.0, 0, 0, 2.0))
-    with pytest.raises(ModelError, match=r"model 'bad_inertia': the inertia of body 'plate' is not positive"):
+    md.body("plate", O, B, 1.0, inertia_dyadic=inertia(B, *moments, *products))
+    with pytest.raises(ModelError, match=r"model 'bad_inertia': the inertia of body 'plate' is not physical at the "
+                                         r"default parameters \(principal moments .*at most the sum of the other two"):
         md.validate()
+
+
+def test_thin_disc_inertia_given_exactly_is_physical():
+    md = Model("thin_disc")
+    (a,) = md.coordinates("a")
+    N, O = md.inertial_frame("N")
+    B = N.orientnew("B", "Axis", [a, N.z])
+    md.body("disc", O, B, 1.0, inertia_dyadic=inertia(B, 0.1, 0.2, 0.1))  # I_axle = 2 I_diameter: on the edge
+    md.validate()
 
 
 def test_wheel_axis_not_fixed_in_its_body():
