@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from .spatial import Signals
 
 DEFAULT_TOL = 1e-10
+EPS = float(np.finfo(float).eps)
 
 
 class CrossCheckError(ModelError):
@@ -172,7 +173,7 @@ def _reduced_check(model: Model, lag: Equations, kane: Equations, states: list[d
             PairResult(mode, "kane~lagrange", "reduced forcing S^T (Q - h)", worst_f)]
 
 
-def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], trees: dict, signals,
+def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], trees: dict, signals: Signals,
                     samples: int = 24, seed: int = 1, tol: float = DEFAULT_TOL) -> list[PairResult]:
     """The recursive algorithms on the kinematic tree against Lagrange's equations.
 
@@ -181,6 +182,11 @@ def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], t
     of Lagrange's system, the composite-rigid-body mass matrix against the Hessian of the kinetic
     energy, the recursive Newton-Euler inverse dynamics at random accelerations against
     ``M qdd + Mdot qd - dT/dq - Q(u = 0)`` and its gravity form against ``dV/dq``.
+
+    The accelerations and multipliers are two stable solutions of the same constrained system,
+    which agree to about ``N eps kappa`` (``N`` and ``kappa`` the size and condition number of
+    Lagrange's KKT matrix at the sample): their relative differences are divided by
+    ``max(1, N eps kappa / tol)``, so an ill-conditioned sample state does not fail a right model.
     """
     rng = np.random.default_rng(seed)
     states = sample_states(model, rng, samples, signals=signals)
@@ -206,9 +212,10 @@ def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], t
             qdd_r = rng.normal(size=n)
             v = [np.asarray(x, dtype=float) for x in f(s["q"], s["qd"], qdd_r, uv, pv)]
             z = np.linalg.solve(v[2], v[3].ravel())
-            worst["qdd"] = max(worst["qdd"], _rel(v[0].ravel(), z[:n]))
+            allowed = max(1.0, v[2].shape[0] * EPS * np.linalg.cond(v[2]) / tol)
+            worst["qdd"] = max(worst["qdd"], _rel(v[0].ravel(), z[:n]) / allowed)
             if m:
-                worst["lam"] = max(worst["lam"], _rel(v[1].ravel(), z[n:n + m]))
+                worst["lam"] = max(worst["lam"], _rel(v[1].ravel(), z[n:n + m]) / allowed)
             worst["M"] = max(worst["M"], _rel(v[4], v[5]))
             worst["tau"] = max(worst["tau"], _rel(v[6].ravel(), v[7].ravel()))
             worst_T = max(worst_T, _rel(v[8].ravel(), v[9].ravel()))

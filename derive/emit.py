@@ -59,11 +59,19 @@ def build_functions(d: Derivation) -> list[Emitted]:
     lag = d.lagrange("torque")
     n, m = lag.n, lag.m
     M, G, Mdot_qd, Q0, D, A, Adot_qd, Tk = (lag.sx[k] for k in ("M", "G", "Mdot_qd", "Q0", "D", "A", "Adot_qd", "T"))
-    energy_route, mass_route = "lagrange", "lagrange"
-    if "torque" in d.trees:  # the tree's O(n) energy graph gives O(n) derivatives; CRBA the mass matrix
+    routes = {k: "lagrange" for k in ("M", "G", "Mdot_qd", "T")}
+    if "torque" in d.trees:
+        # CRBA's mass matrix and the tree's O(n) energy graph (O(n) derivatives by AD) against
+        # Lagrange's flat ones, all proven equal by the cross-check: each function the smaller graph
         pc = d.trees["torque"].pieces(sig, "torque")
-        G, Mdot_qd, Tk, energy_route = pc["G"], pc["Mdot_qd"], pc["T"], "tree_energy"
-        M, mass_route = pc["M"], "composite_rigid_body"
+        tree_route = {"M": "composite_rigid_body", "G": "tree_energy", "Mdot_qd": "tree_energy", "T": "tree_energy"}
+        signature = {"M": [q, p], "G": [q, qd, p], "Mdot_qd": [q, qd, p], "T": [q, qd, p]}
+        flat = {"M": M, "G": G, "Mdot_qd": Mdot_qd, "T": Tk}
+        for k in flat:
+            routes[k] = _smallest([("", v) for v in signature[k]], {"lagrange": flat[k], tree_route[k]: pc[k]})
+            flat[k] = pc[k] if routes[k] != "lagrange" else flat[k]
+        M, G, Mdot_qd, Tk = flat["M"], flat["G"], flat["Mdot_qd"], flat["T"]
+    mass_route, energy_route = routes["M"], routes
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc, route="lagrange"):
@@ -79,9 +87,11 @@ def build_functions(d: Derivation) -> list[Emitted]:
         add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.", "kinematics")
         add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.", "kinematics")
     add("input_matrix", [("q", q), ("p", p)], [("D", D)], "Input matrix D(q): generalized force Q = D u.")
-    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", energy_route)
-    add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.", energy_route)
-    add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).", energy_route)
+    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", energy_route["G"])
+    add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.",
+        energy_route["Mdot_qd"])
+    add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).",
+        energy_route["T"])
     if md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:
@@ -156,11 +166,19 @@ def build_functions(d: Derivation) -> list[Emitted]:
 
 
 def _smallest(ins: list, routes: dict) -> str:
-    """The route whose expression compiles to the fewest instructions (ties: the first listed)."""
+    """The route whose expression compiles to the fewest instructions (ties: the first listed).
+
+    A graph with more than four times the nodes of the smallest never wins after common
+    subexpressions are merged, so only the others are compiled to count (a 40-link chain's
+    flat mass matrix has over a million nodes, its composite-rigid-body one some twenty thousand).
+    """
+    nodes = {r: ca.n_nodes(ca.densify(e)) for r, e in routes.items()}
+    near = [r for r in routes if nodes[r] <= 4 * min(nodes.values())]
+
     def size(expr):
         return ca.Function("size", [v for _, v in ins], [ca.densify(expr)], {"cse": True}).n_instructions()
 
-    return min(routes, key=lambda r: (size(routes[r]), list(routes).index(r)))
+    return min(near, key=lambda r: (size(routes[r]), list(routes).index(r)))
 
 
 def _inverse_dynamics_functions(d: Derivation, sig, M, h, add) -> None:

@@ -352,17 +352,33 @@ class Model:
                  coordinate: sp.Function, actuated: bool = True) -> ReferenceFrame:
         """A revolute joint, declared once: kinematics, reactions and actuator.
 
-        The child's frame is ``frame`` (fixed in ``parent``, a body or ``"ground"``) turned by
-        ``coordinate`` about ``axis`` (a vector of ``frame``) through ``point`` (fixed in the
-        parent). The joint carries Newton-Euler's reactions (the force and the moment normal to
-        the axis) and makes the bodies a kinematic tree; ``actuated`` declares its effort input
-        ``tau_<name>``: a torque about the axis on the child and its reaction on the parent.
+        The child's frame is ``frame`` turned by ``coordinate`` about ``axis``; the joint carries
+        Newton-Euler's reactions (the force and the moment normal to the axis) and makes the
+        bodies a kinematic tree.
+
+        Parameters
+        ----------
+        name : str
+            Joint name (its effort input is ``tau_<name>``).
+        parent, child : str
+            Body names; ``parent`` may be ``"ground"``. Declare the child body in the returned frame.
+        frame : ReferenceFrame
+            The joint frame, fixed in the parent.
+        point : Point
+            A point of the axis, fixed in the parent (the child's origin for the recursive algorithms).
+        axis : Vector
+            The rotation axis, fixed in ``frame`` (normalized here: the effort is per radian).
+        coordinate : dynamic symbol
+            The joint angle, one of the model's coordinates.
+        actuated : bool
+            Declare the effort input: a torque about the axis on the child and its reaction on the parent.
 
         Returns
         -------
         ReferenceFrame
             The child's frame (named after the child); declare the child body in it.
         """
+        axis = _unit(axis, f"model {self.name!r}: revolute joint {name!r}")
         child_frame = frame.orientnew(child, "Axis", [coordinate, axis])
         self.joint(name, parent, child, point, axis=axis)
         if actuated:
@@ -376,17 +392,32 @@ class Model:
                   coordinate: sp.Function, actuated: bool = True) -> tuple[ReferenceFrame, Point]:
         """A prismatic joint, declared once: the child slides by ``coordinate`` along ``axis``.
 
-        The child's frame is ``frame`` (fixed in ``parent``) and its origin ``point`` (fixed in the
-        parent) moved by ``coordinate * axis``. The joint carries Newton-Euler's reactions (the
-        force normal to the axis and the whole moment, at the child's origin); ``actuated``
-        declares its effort input ``tau_<name>``, a force along the axis on the child and its
-        reaction on the parent.
+        The joint carries Newton-Euler's reactions (the force normal to the axis and the whole
+        moment, at the child's origin) and makes the bodies a kinematic tree.
+
+        Parameters
+        ----------
+        name : str
+            Joint name (its effort input is ``tau_<name>``).
+        parent, child : str
+            Body names; ``parent`` may be ``"ground"``.
+        frame : ReferenceFrame
+            The joint frame, fixed in the parent; the child's frame is parallel to it.
+        point : Point
+            Fixed in the parent: the child's origin at ``coordinate = 0``.
+        axis : Vector
+            The sliding direction, fixed in ``frame`` (normalized here: the coordinate is in metres).
+        coordinate : dynamic symbol
+            The displacement, one of the model's coordinates.
+        actuated : bool
+            Declare the effort input: a force along the axis on the child and its reaction on the parent.
 
         Returns
         -------
         (ReferenceFrame, Point)
             The child's frame and origin; declare the child body relative to them.
         """
+        axis = _unit(axis, f"model {self.name!r}: prismatic joint {name!r}")
         child_frame = frame.orientnew(child, "Axis", [0, frame.z])  # parallel to the joint frame
         origin = point.locatenew(child, coordinate * axis)
         self.joint(name, parent, child, origin, axis=axis, kind="prismatic")
@@ -855,6 +886,13 @@ def physical_inertia_violation(I: np.ndarray, planar: bool = False) -> list[floa
     if moments[0] < -INERTIA_TOL * scale or moments[2] - moments[0] - moments[1] > INERTIA_TOL * scale:
         return [float(e) for e in moments]
     return None
+
+
+def _unit(v: Vector, where: str) -> Vector:
+    """``v`` as a unit vector (efforts and coordinates are per unit of the axis)."""
+    if _vanishes(v.magnitude()):
+        raise ModelError(f"{where}: the axis is the zero vector")
+    return v if _is_unit(v) else v.normalize()
 
 
 def _is_unit(v: Vector) -> bool:

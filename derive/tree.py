@@ -28,6 +28,7 @@ depend on (a revolute joint's ``S`` is a constant axis).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
@@ -36,6 +37,9 @@ from sympy.physics.vector import Vector
 
 from .equations import mode_loads
 from .model import GROUND, Model
+
+if TYPE_CHECKING:
+    from .spatial import Signals
 
 
 class NotATree(Exception):
@@ -117,12 +121,14 @@ class Tree:
     qd: ca.SX
     depth: int = 0
     _pieces: dict | None = None
+    _pieces_key: tuple = ()
 
-    def pieces(self, sig, mode: str) -> dict:
+    def pieces(self, sig: Signals, mode: str) -> dict:
         """The emitted expressions (built once): constrained ``qdd`` and ``lam`` (signals' constraint
         rows), ``M``, inverse dynamics ``tau(q, qd, qdd)`` and, with gravity, ``tau_g(q)``; the
         loads that depend on the inputs are left out of the inverse dynamics (u = 0)."""
-        if self._pieces is None:
+        if self._pieces is None or self._pieces_key != (id(sig), mode):
+            self._pieces_key = (id(sig), mode)
             u = sig.u[mode]
             A = sig.A if sig.A is not None else ca.SX(0, self.n)
             Adot_qd = sig.Adot_qd if sig.Adot_qd is not None else ca.SX(0, 1)
@@ -401,7 +407,7 @@ def _topological(model: Model) -> tuple[list[str], dict, dict]:
     return order, parent, joint_of
 
 
-def build(model: Model, sig, mode: str) -> Tree:
+def build(model: Model, sig: Signals, mode: str) -> Tree:
     """The model's kinematic tree in ``mode`` (raises :class:`NotATree` with the reason)."""
     from .spatial import Lowering
 
@@ -424,6 +430,9 @@ def build(model: Model, sig, mode: str) -> Tree:
         E = frames.rot(frame_of[b], frame_of[pb])
         r = frames.offset(origin[b], origin[pb], frame_of[pb])
         coords = [k for k in range(n) if ca.depends_on(ca.vertcat(ca.vec(E), r), q[k])]
+        if not coords:
+            raise NotATree(f"body {b!r} moves with no coordinate of its own relative to "
+                           f"{'the ground' if pb == GROUND else repr(pb)}")
         for k in coords:
             if k in owner:
                 raise NotATree(f"coordinate {model.q[k].func} moves both body {owner[k]!r} and body {b!r} relative to "
@@ -433,8 +442,11 @@ def build(model: Model, sig, mode: str) -> Tree:
         S = ca.jacobian(vJ, qd[coords]) if coords else ca.SX(6, 0)
         S = _constant_in(S, q, coords, sig.p, model)
         cJ = ca.jtimes(S @ qd[coords], q, qd) if ca.depends_on(S, q) else None
-        links.append(Link(b, index[pb] if pb != GROUND else -1, coords, E, r, S, cJ,
-                          _spatial_inertia(model, b, origin[b], frames), loads.get(b)))
+        inertia = _spatial_inertia(model, b, origin[b], frames)
+        if ca.depends_on(inertia.h, q):
+            raise NotATree(f"the origin of body {b!r} (its joint's point) is not fixed in it: a revolute joint's point "
+                           "lies on its axis, a prismatic joint's moves with the child")
+        links.append(Link(b, index[pb] if pb != GROUND else -1, coords, E, r, S, cJ, inertia, loads.get(b)))
     missing = [str(model.q[k].func) for k in range(n) if k not in owner]
     if missing:
         raise NotATree(f"coordinates {missing} move no body relative to its parent")
@@ -478,7 +490,8 @@ def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) 
             q2 = qv.copy()
             q2[k] = rng.uniform(-3, 3)
             s1, s2 = np.asarray(f(qv, pv)), np.asarray(f(q2, pv))
-            if np.max(np.abs(s1 - s2)) > 1e-12 * max(1.0, np.max(np.abs(s1))):
+            if not (np.all(np.isfinite(s1)) and np.all(np.isfinite(s2))) or \
+                    np.max(np.abs(s1 - s2)) > 1e-12 * max(1.0, np.max(np.abs(s1))):
                 same = False
                 break
         if same:
@@ -516,7 +529,7 @@ def _loads(model: Model, mode: str, frames: _Frames, origin: dict, frame_of: dic
     return out
 
 
-def build_all(model: Model, sig, modes: list[str]) -> tuple[dict, dict]:
+def build_all(model: Model, sig: Signals, modes: list[str]) -> tuple[dict, dict]:
     """Trees per mode where the model has one: ({mode: Tree}, {mode: reason it has none})."""
     trees, why = {}, {}
     for mode in modes:

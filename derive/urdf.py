@@ -89,16 +89,23 @@ class _Builder:
         self.robot, self.file, self.mimic = robot, file, mimic
         self.links = {lk.name: lk for lk in robot.links}
         self.children: dict[str, list] = {}
-        parents = set()
+        child_links = set()
         for j in robot.joints:
             self.children.setdefault(j.parent, []).append(j)
-            parents.add(j.child)
-        roots = [lk for lk in self.links if lk not in parents]
+            child_links.add(j.child)
+        roots = [lk for lk in self.links if lk not in child_links]
         if len(roots) != 1:
             raise ModelError(f"{file}: a URDF tree has one root link, found {roots}")
         self.md = Model(name, f"{robot.name} (from {file})")
         self.movable = [j for j in self._dfs(roots[0]) if j.type != "fixed"]
         self._check_joints()
+        seen: dict[str, str] = {}
+        for j in self.movable:  # coordinates and inputs are named after the joints
+            ident = _identifier(j.name)
+            if ident in seen or ident == "g":
+                raise ModelError(f"{file}: joints {seen.get(ident, 'g (gravity)')!r} and {j.name!r} both name "
+                                 f"the coordinate {ident!r}; rename one of them")
+            seen[ident] = j.name
         self.g = self.md.parameter("g", 9.81, "m/s^2", "gravity (along -z of the root frame)")
         names = [_identifier(j.name) for j in self.movable]
         self.q = dict(zip((j.name for j in self.movable), self.md.coordinates(" ".join(names)))) if names else {}
@@ -158,6 +165,8 @@ class _Builder:
             self._merge(self.carrier[j.child], j.child)
             return
         axis = _snap(np.asarray(j.axis if j.axis is not None else [1.0, 0.0, 0.0], dtype=float))
+        if np.linalg.norm(axis) < SNAP:
+            raise ModelError(f"{self.file}: joint {j.name!r} has the zero axis")
         axis = axis / np.linalg.norm(axis)
         a = _vector(axis, jf)
         qi, parent_body = self.q[j.name], self.carrier[j.parent]
@@ -181,7 +190,11 @@ class _Builder:
         mass, first, parts = 0.0, np.zeros(3), []
         for link in self.merged[body]:
             inert = self.links[link].inertial
-            if inert is None or not inert.mass:
+            if inert is None:
+                continue
+            if not inert.mass:
+                if np.any(np.asarray(inert.inertia, dtype=float) != 0):
+                    raise ModelError(f"{self.file}: link {link!r} has rotational inertia but no mass")
                 continue
             R, p = self.pose[link]
             To = np.eye(4) if inert.origin is None else np.asarray(inert.origin, dtype=float)

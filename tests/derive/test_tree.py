@@ -143,3 +143,13 @@ def test_joint_inertia_of_a_multi_dof_joint_is_inverted_stably():
     worst = {(r.pair, r.quantity): r.residual for r in d.residuals}
     assert worst[("articulated_body~lagrange", "qdd")] < 1e-11
     assert np.isfinite(worst[("articulated_body~lagrange", "lambda")])
+
+
+def test_a_body_without_a_coordinate_of_its_own_is_no_tree():
+    """A body welded to the ground (no joint, no coordinate): the flat routes derive the model."""
+    md = _two_links(absolute=False)
+    N, O = md.inertial, md.origin
+    md.body("stator", O.locatenew("G_stator", 0.1 * N.x), N, 2.0, inertia_dyadic=inertia(N, 0.01, 0.01, 0.01))
+    sig = spatial.Signals.of(md, ["torque"])
+    trees, why = tree.build_all(md, sig, ["torque"])
+    assert not trees and "body 'stator' moves with no coordinate of its own relative to the ground" in why["torque"]

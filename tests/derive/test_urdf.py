@@ -144,7 +144,8 @@ def test_joint_types_not_supported_say_so(tmp_path, kind, message):
 
 def test_a_moving_massless_link_is_refused(tmp_path):
     path = tmp_path / "massless.urdf"
-    path.write_text(TINY.replace('<mass value="0.3"/>', '<mass value="0"/>'))
+    path.write_text(TINY.replace('<mass value="0.3"/>', '<mass value="0"/>').replace(
+        'ixx="0.001" ixy="0" ixz="0" iyy="0.0008" iyz="0" izz="0.0012"', 'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"'))
     with pytest.raises(ModelError, match="link 'hand' moves by joint but has no mass"):
         urdf.load(path)
 
@@ -163,3 +164,43 @@ def test_cli_derives_a_urdf_into_a_folder(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "runtime", "derive", str(tmp_path / "missing.urdf")],
                          capture_output=True, text=True, cwd=REPO)
     assert bad.returncode != 0 and "no URDF file" in bad.stderr
+
+
+SIBLINGS = """<robot name="fork">
+  <link name="base"/>
+  <joint name="b_right" type="revolute">
+    <parent link="base"/><child link="right"/><origin xyz="0 -0.2 0.1"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="2"/>
+  </joint>
+  <link name="right"><inertial><origin xyz="0 -0.1 0"/><mass value="1.1"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.004" iyz="0" izz="0.012"/></inertial></link>
+  <joint name="a_left" type="revolute">
+    <parent link="base"/><child link="left"/><origin xyz="0 0.2 0.1"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="2"/>
+  </joint>
+  <link name="left"><inertial><origin xyz="0.05 0.1 0"/><mass value="0.8"/>
+    <inertia ixx="0.006" ixy="0.001" ixz="0" iyy="0.005" iyz="0" izz="0.007"/></inertial></link>
+</robot>
+"""
+
+
+def test_siblings_take_pinocchio_order_by_joint_name(tmp_path):
+    """Declared right before left, numbered left (a_left) before right (b_right), as Pinocchio does."""
+    path = tmp_path / "fork.urdf"
+    path.write_text(SIBLINGS)
+    md = urdf.load(path)
+    assert [str(c.func) for c in md.q] == ["a_left", "b_right"]
+    write(derive(md, samples=20), tmp_path / "gen")
+    _against_pinocchio(tmp_path / "gen", "fork", pin.buildModelFromXML(SIBLINGS))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (('name="a_left"', 'name="b-right"'), "joints 'b-right' and 'b_right' both name the coordinate 'b_right'"),
+    (('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>'), "joint 'a_left' has the zero axis"),
+    (('<mass value="0.8"/>', '<mass value="0"/>'), "link 'left' has rotational inertia but no mass"),
+])
+def test_ambiguous_urdf_input_is_refused(tmp_path, edit, message):
+    path = tmp_path / "odd.urdf"
+    path.write_text(SIBLINGS.replace(*edit))
+    with pytest.raises(ModelError, match=message):
+        urdf.load(path)

@@ -79,7 +79,7 @@ def test_every_declared_bound_is_enforced(homer):
 def test_a_triangle_violating_inertia_is_refused(whipple):
     q = np.zeros(8)
     with pytest.raises(ParameterDomainError, match=r"the inertia of body 'rear_frame' is not physical at "
-                                                   r"I_Bxx = 9.2, I_Bxz = 2.4, I_Byy = 11, I_Bzz = 30, .*principal "
+                                                   r"I_Bxx = 9.2, I_Bxz = 2.4, I_Byy = 11, I_Bzz = 30\b.*principal "
                                                    r"moments 8.9.*at most the sum of the other two"):
         whipple.mass_matrix(q, {"I_Bzz": 30.0})  # every entry positive, the tensor positive definite
     # a thin wheel given exactly (axle = 2 x diameter) is on the edge and passes; beyond it, not
