@@ -11,7 +11,8 @@ and ``--memory-limit`` GB of address space ("timeout" / "out of memory" otherwis
 - the stage times of the derivation (``timings.json``, as ``python -m derive`` prints them);
 - the SX instruction count of every emitted function, forward dynamics beside Pinocchio's ABA
   on SX (published figures: the PyPI wheel has no CasADi bindings) and the mass matrix beside
-  n^2 (no CRBA SX figure is known);
+  n^2 and Pinocchio's CRBA on SX, inverse dynamics beside its RNEA (figures measured with
+  casadi_kin_dyn, see ``PIN_CRBA_SX``);
 - gcc -O3 time of all the model's generated C (each .c compiled on its own, 2 in parallel,
   then linked) and of forward_dynamics alone (its own C file when the emission writes one,
   else CasADi's C of that one function);
@@ -37,7 +38,6 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 import timeit  # noqa: E402
-from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -47,6 +47,11 @@ sys.path.insert(0, str(REPO))
 
 SIZES = [2, 5, 10, 15, 20, 25, 30, 40]
 PIN_ABA_SX = {10: 4368, 25: 12143, 40: 19897}  # Pinocchio's ABA on CasADi SX, instructions (published)
+# Pinocchio 2.6.20's CRBA and RNEA templated on casadi::SX (cmeel-casadi-kin-dyn 1.6.14, CasADi 3.6.3),
+# for this chain written as a URDF, instructions after CSE; measured once outside this repository,
+# since that package pins other Pinocchio and CasADi builds than the project's
+PIN_CRBA_SX = {10: 1870, 25: 9739, 40: 23456}
+PIN_RNEA_SX = {10: 2006, 25: 5410, 40: 8815}
 CFLAGS = ["-O3", "-fPIC"]
 TARGET_DERIVE_S, TARGET_DERIVE_GB, TARGET_MODELS_S, TARGET_COMPILE_S = 60.0, 1.0, 15.0, 60.0
 
@@ -115,21 +120,13 @@ def gcc(args: list[str], cwd: Path, timeout: float) -> None:
 
 
 def compile_all(folder: Path, timeout: float) -> float:
-    """Every .c of the model folder compiled on its own (2 at a time), then linked into lib<model>.so.
-
-    The stamp the runtime checks (the manifest's C hash) is written beside it, so
-    ``runtime.load(..., backend="lib")`` takes the library.
-    """
-    man = json.loads((folder / "manifest.json").read_text())
-    sources = sorted(p.name for p in folder.glob("*.c"))
+    """``make lib`` on the model folder, as a user builds it: one object per function (in
+    parallel on the machine's cores), linked into lib<model>.so with the stamp the runtime
+    checks, so ``runtime.load(..., backend="lib")`` takes the library."""
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(2) as ex:
-        list(ex.map(lambda s: gcc([*CFLAGS, "-c", s, "-o", f"{s[:-2]}.o"], folder, timeout), sources))
-    lib = f"lib{man['model']}.so"
-    gcc(["-shared", "-o", lib, *(f"{s[:-2]}.o" for s in sources), "-lm"], folder, timeout)
-    seconds = time.perf_counter() - t0
-    (folder / f"{lib}.sha256").write_text(man["c_sha256"] + "\n")
-    return seconds
+    subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "lib", f"GENERATED={folder.parent}"],
+                   check=True, capture_output=True, timeout=timeout)
+    return time.perf_counter() - t0
 
 
 def compile_one(folder: Path, name: str, timeout: float) -> float:
@@ -234,12 +231,14 @@ def print_tables(res: dict[int, dict], models_s: float | str | None, samples: in
         rows = []
         for n, r in ok.items():
             ins = r["instructions"]
-            rows.append([n, ins["mass_matrix"], n * n, fmt(ins["mass_matrix"] / n**2, ".0f"),
-                         fmt(ins.get("inverse_dynamics"), "d"), fmt(ins.get("generalized_gravity"), "d")])
-        table("Mass matrix beside n^2 (no CRBA SX figure is known: CRBA grows as n^2 on a chain, so a flat "
-              "M / n^2 column is CRBA-like growth); inverse dynamics and gravity when emitted",
-              ["n", "mass_matrix", "n^2", "M / n^2", "inverse_dynamics", "generalized_gravity"], rows)
-    table("gcc -O3 -fPIC, wall s (all of the model's C: each file compiled, 2 in parallel, then linked)",
+            rows.append([n, ins["mass_matrix"], PIN_CRBA_SX.get(n, "-"), fmt(ins["mass_matrix"] / n**2, ".0f"),
+                         fmt(ins.get("inverse_dynamics"), "d"), PIN_RNEA_SX.get(n, "-"),
+                         fmt(ins.get("generalized_gravity"), "d")])
+        table("Mass matrix beside Pinocchio's CRBA on SX (M / n^2 flat: CRBA's growth on a chain); inverse "
+              "dynamics beside its RNEA; generalized gravity",
+              ["n", "mass_matrix", "Pinocchio CRBA", "M / n^2", "inverse_dynamics", "Pinocchio RNEA",
+               "generalized_gravity"], rows)
+    table("gcc -O3 -fPIC, wall s (all of the model's C: `make lib`, one object per function in parallel, then linked)",
           ["n", "all C files", "files", "forward_dynamics alone"],
           [[n, fmt(r.get("compile_all")), r.get("c_files", "-"), fmt(r.get("compile_fd"))] for n, r in ok.items()])
     table(f"Forward dynamics per call, us (batch and loop: per sample over N = {samples} states)",
@@ -284,8 +283,14 @@ def print_targets(res: dict[int, dict], models_s: float | str | None) -> None:
             fd = r["instructions"]["forward_dynamics"]
             rows.append([what, fd, verdict(fd <= PIN_ABA_SX[n])])
     ok = {n: r for n, r in res.items() if "failed" not in r}
-    rows.append(["mass-matrix instructions <= CRBA's", "no CRBA SX figure known: see the M / n^2 table",
-                 verdict(None)])
+    for n in sorted(PIN_CRBA_SX):
+        r = ok.get(n)
+        what = f"mass-matrix instructions <= Pinocchio CRBA's at n={n} ({PIN_CRBA_SX[n]})"
+        if r is None:
+            rows.append([what, "not run", verdict(None)])
+        else:
+            rows.append([what, r["instructions"]["mass_matrix"], verdict(r["instructions"]["mass_matrix"]
+                                                                          <= PIN_CRBA_SX[n])])
     timed = {n: r["calls"] for n, r in ok.items() if "runtime call" in r.get("calls", {})}
     slower = [n for n, c in timed.items() if c["runtime call"] >= c["pin.aba call"]]
     rows.append(["compiled forward dynamics per call (runtime, lib) faster than pin.aba at every n",
