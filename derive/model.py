@@ -319,11 +319,15 @@ class Model:
         self.inputs.extend(syms)
         return syms
 
-    def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, izz: sp.Expr = 0,
-             ixx: sp.Expr = 0, iyy: sp.Expr = 0, ixy: sp.Expr = 0, iyz: sp.Expr = 0, izx: sp.Expr = 0,
+    def body(self, name: str, masscenter: Point, frame: ReferenceFrame, mass: sp.Expr, *, ixx: sp.Expr = 0,
+             iyy: sp.Expr = 0, izz: sp.Expr = 0, ixy: sp.Expr = 0, iyz: sp.Expr = 0, izx: sp.Expr = 0,
              inertia_dyadic: Dyadic | None = None) -> Body:
         """A rigid body with its central inertia: the six tensor entries in its own frame, or any
-        central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame fixed in the body)."""
+        central inertia dyadic (``sympy.physics.mechanics.inertia``, in any frame fixed in the body).
+
+        The entries are keyword-only, in SymPy's order (``inertia(frame, ixx, iyy, izz, ixy, iyz,
+        izx)``), so a positional call cannot mistake one for another; a planar body needs ``izz`` only.
+        """
         comps = (ixx, iyy, izz, ixy, iyz, izx)
         if inertia_dyadic is not None and any(sp.sympify(v) != 0 for v in comps):
             raise ModelError(f"model {self.name!r}: body {name!r} gives both an inertia dyadic and inertia "

@@ -130,3 +130,18 @@ def test_unknown_domain_is_refused():
         cart().parameter("c", 1.0, "N s/m", "drag", domain="postive")
     with pytest.raises(ModelError, match=r"must be an interval of the reals"):
         cart().parameter("c", 1.0, "N s/m", "drag", domain=sp.FiniteSet(1, 2))
+
+
+def test_inertia_entries_are_keyword_only_in_sympys_order():
+    """md.body(name, G, frame, m, ixx, ...) positionally would risk mistaking izz for ixx (the
+    order used to start with izz): the entries are keywords, as SymPy's inertia() orders them."""
+    import inspect
+
+    md = cart()
+    params = inspect.signature(md.body).parameters
+    entries = ["ixx", "iyy", "izz", "ixy", "iyz", "izx"]
+    assert [n for n in params if n in entries] == entries
+    assert all(params[n].kind is inspect.Parameter.KEYWORD_ONLY for n in entries)
+    b = md.bodies[0]
+    with pytest.raises(TypeError):
+        md.body("other", b.masscenter, b.frame, 1.0, 0.2)  # type: ignore[misc]
