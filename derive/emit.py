@@ -71,7 +71,6 @@ def build_functions(d: Derivation) -> list[Emitted]:
             routes[k] = _smallest([("", v) for v in signature[k]], {"lagrange": flat[k], tree_route[k]: pc[k]})
             flat[k] = pc[k] if routes[k] != "lagrange" else flat[k]
         M, G, Mdot_qd, Tk = flat["M"], flat["G"], flat["Mdot_qd"], flat["T"]
-    mass_route, energy_route = routes["M"], routes
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc, route="lagrange"):
@@ -82,16 +81,16 @@ def build_functions(d: Derivation) -> list[Emitted]:
 
     trees = d.trees
     add("mass_matrix", [("q", q), ("p", p)], [("M", M)], "Mass matrix M(q) of the generalized coordinates.",
-        mass_route)
+        routes["M"])
     if m:
         add("constraint_matrix", [("q", q), ("p", p)], [("A", A)], "Constraint matrix A(q): A qd = 0.", "kinematics")
         add("constraint_bias", [("q", q), ("qd", qd), ("p", p)], [("Adot_qd", Adot_qd)], "Adot qd.", "kinematics")
     add("input_matrix", [("q", q), ("p", p)], [("D", D)], "Input matrix D(q): generalized force Q = D u.")
-    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", energy_route["G"])
+    add("kinetic_gradient", [("q", q), ("qd", qd), ("p", p)], [("G", G)], "G = dT/dq.", routes["G"])
     add("mass_matrix_dot_qd", [("q", q), ("qd", qd), ("p", p)], [("Mdot_qd", Mdot_qd)], "Mdot qd.",
-        energy_route["Mdot_qd"])
+        routes["Mdot_qd"])
     add("kinetic_energy", [("q", q), ("qd", qd), ("p", p)], [("T", Tk)], "Kinetic energy T(q, qd).",
-        energy_route["T"])
+        routes["T"])
     if md.gravity_field is not None:
         add("potential_energy", [("q", q), ("p", p)], [("V_gravity", lag.sx["V"])], "Potential energy of gravity V(q).")
     if md.holonomic_constraints:

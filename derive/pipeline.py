@@ -58,10 +58,9 @@ def derive(model: Model, samples: int = 24) -> Derivation:
         raise ModelError(f"model {model.name!r}: fewer than two derivation methods apply, nothing to cross-check "
                          f"({'; '.join(skipped.values())})")
     d = Derivation(model, equations, [], skipped=skipped, signals=signals, timings=timings)
-    if signals is not None:
-        t0 = time.perf_counter()
-        d.trees, d.tree_skipped = tree.build_all(model, signals, modes)
-        timings["kinematic tree"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d.trees, d.tree_skipped = tree.build_all(model, signals, modes)
+    timings["kinematic tree"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     _check_mass_matrix(model, d)
     d.residuals = crosscheck(model, equations, signals, samples=samples)

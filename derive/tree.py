@@ -205,7 +205,8 @@ class Tree:
                 continue
             vJ = lk.S @ qd[lk.coords]
             v[i] = vJ if lk.parent < 0 else self.motion(lk, v[lk.parent]) + vJ
-            c[i] = self.cross_motion(v[i], vJ) + (ca.substitute(lk.cJ, self.qd, qd) if lk.cJ is not None else 0)
+            cJ = 0 if lk.cJ is None else lk.cJ if qd is self.qd else ca.substitute(lk.cJ, self.qd, qd)
+            c[i] = self.cross_motion(v[i], vJ) + cJ
         return [v, c]
 
     # ---- the algorithms -----------------------------------------------------------------
