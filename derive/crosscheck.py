@@ -96,14 +96,14 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], signal
 
 
 def model_dims(model: Model) -> tuple[int, int]:
-    return len(model.q), model.n_constraints
+    return model.nv, model.n_constraints
 
 
 def _constraint_functions(signals: Signals):
     """(q, qd, p) -> (A, Adot qd) as numpy arrays."""
     if signals.A is None or signals.Adot_qd is None:
         raise ValueError("the signals carry no constraint rows (spatial.derive_all sets them)")
-    f = ca.Function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
+    f = signals.function("A_Adot", [signals.q, signals.qd, signals.p], [signals.A, signals.Adot_qd])
     return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
 
 
@@ -114,7 +114,7 @@ def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray]
     worst = 0.0
     for s, z in zip(states, sol):
         Am, b = (np.asarray(v, dtype=float) for v in f(s["q"], s["qd"], [s["p"][p] for p in model.param_symbols]))
-        worst = max(worst, _rel(Am @ z[:len(model.q)], -b.ravel()))
+        worst = max(worst, _rel(Am @ z[:model.nv], -b.ravel()))
     return worst
 
 
@@ -128,14 +128,14 @@ def _power_function(mode: str, eqs: dict[str, Equations], sig: Signals):
     sx: dict = next(e.sx for e in eqs.values() if "T" in e.sx)
     u = sig.u[mode]
     Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
-    f = ca.Function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
+    f = sig.function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
                     [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), ca.dot(sig.qd, Q)])
     return lambda *args: [v.full() for v in f(*args)]
 
 
 def _power_residual(model: Model, f, states: list[dict], u_values: list, sol: list[np.ndarray]) -> float:
     """|dT/dq qd + dT/dqd qdd - P| relative to the largest of the three terms (at least 1)."""
-    n, worst = len(model.q), 0.0
+    n, worst = model.nv, 0.0
     for s, u, z in zip(states, u_values, sol):
         gq, gqd, P = f(s["q"], s["qd"], z[:n], u, [s["p"][p] for p in model.param_symbols])
         a = float(np.asarray(gq, dtype=float).ravel() @ np.asarray(s["qd"], dtype=float).ravel())
@@ -204,7 +204,7 @@ def crosscheck_tree(model: Model, equations: dict[tuple[str, str], Equations], t
         if "tau_g" in pc:
             outs += [pc["tau_g"], ca.gradient(lag["V"], sig.q)]
         worst_T = 0.0
-        f = ca.Function("tree_check", [sig.q, sig.qd, sig.qdd, u, sig.p], outs)
+        f = sig.function("tree_check", [sig.q, sig.qd, sig.qdd, u, sig.p], outs)
         worst = {k: 0.0 for k in ("qdd", "lam", "M", "tau", "tau_g")}
         for s in states:
             pv = [s["p"][k] for k in model.param_symbols]

@@ -19,7 +19,7 @@ from pathlib import Path
 import casadi as ca
 import sympy as sp
 
-from . import codegen, domains, laws, partition
+from . import codegen, domains, laws, lie, partition
 from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
@@ -68,14 +68,15 @@ def build_functions(d: Derivation) -> list[Emitted]:
         signature = {"M": [q, p], "G": [q, qd, p], "Mdot_qd": [q, qd, p], "T": [q, qd, p]}
         flat = {"M": M, "G": G, "Mdot_qd": Mdot_qd, "T": Tk}
         for k in flat:
-            routes[k] = _smallest([("", v) for v in signature[k]], {"lagrange": flat[k], tree_route[k]: pc[k]})
+            routes[k] = _smallest([("", v) for v in signature[k]], {"lagrange": flat[k], tree_route[k]: pc[k]}, sig)
             flat[k] = pc[k] if routes[k] != "lagrange" else flat[k]
         M, G, Mdot_qd, Tk = flat["M"], flat["G"], flat["Mdot_qd"], flat["T"]
     out: list[Emitted] = []
 
     def add(name, ins, outs, doc, route="lagrange"):
         # outputs dense: the runtime's buffers and the C callers read full column-major arrays
-        f = ca.Function(name, [v for _, v in ins], [ca.densify(v) for _, v in outs], [k for k, _ in ins],
+        syms, exprs = _at_configuration(sig, ins, [v for _, v in outs])
+        f = ca.Function(name, syms, [ca.densify(v) for v in exprs], [k for k, _ in ins],
                         [k for k, _ in outs], {"cse": True})
         out.append(Emitted(f, doc, route))
 
@@ -121,11 +122,11 @@ def build_functions(d: Derivation) -> list[Emitted]:
             z = solve_kkt(K, r, n, m)
             qdd_routes.setdefault("lagrange", z[:n])
             lam_routes["lagrange"] = z[n:n + m]
-        route = _smallest(ins, qdd_routes)
+        route = _smallest(ins, qdd_routes, sig)
         add(f"forward_dynamics{suffix}", ins, [("qdd", qdd_routes[route])],
             f"Constrained accelerations qdd ({ROUTES[route]}), {what} u.", route)
         if m:
-            route = _smallest(ins, lam_routes)
+            route = _smallest(ins, lam_routes, sig)
             add(f"multipliers{suffix}", ins, [("lam", lam_routes[route])],
                 f"Reaction forces of the {'' if md.holonomic_constraints else 'no-slip '}constraints along their "
                 f"directions [N] ({ROUTES[route]}), {what} u.", route)
@@ -136,6 +137,7 @@ def build_functions(d: Derivation) -> list[Emitted]:
     if md.motors:
         _motor_functions(d, sig, add)
     _output_functions(d, sig, add)
+    _configuration_functions(md, add)
     for mode, suffix in (("torque", ""), ("motor", "_motor")):
         if mode in d.linear:
             lin = d.linear[mode]
@@ -164,7 +166,14 @@ def build_functions(d: Derivation) -> list[Emitted]:
     return out
 
 
-def _smallest(ins: list, routes: dict) -> str:
+def _at_configuration(sig, ins: list, outs: list) -> tuple[list, list]:
+    """Inputs and outputs of an emitted function: the configuration in place of the tangent
+    coordinates (every chart at its centre) when the model has quaternions."""
+    syms = [sig.q_in if v is sig.q else v for _, v in ins]
+    return syms, sig.emitted(list(outs))
+
+
+def _smallest(ins: list, routes: dict, sig) -> str:
     """The route whose expression compiles to the fewest instructions (ties: the first listed).
 
     A graph with more than four times the nodes of the smallest never wins after common
@@ -175,7 +184,8 @@ def _smallest(ins: list, routes: dict) -> str:
     near = [r for r in routes if nodes[r] <= 4 * min(nodes.values())]
 
     def size(expr):
-        return ca.Function("size", [v for _, v in ins], [ca.densify(expr)], {"cse": True}).n_instructions()
+        syms, exprs = _at_configuration(sig, ins, [expr])
+        return ca.Function("size", syms, [ca.densify(exprs[0])], {"cse": True}).n_instructions()
 
     return min(near, key=lambda r: (size(routes[r]), list(routes).index(r)))
 
@@ -270,6 +280,40 @@ def _motor_functions(d: Derivation, sig, add) -> None:
             "(inputs without a motor unchanged).")
 
 
+def _configuration_functions(md, add) -> None:
+    """integrate, difference, the kinematic map and the Lie bracket, joint by joint (plain
+    coordinates: q + v dt, q1 - q0, qd, 0)."""
+    nq, nv = len(md.q), md.nv
+    q, q1, v, w = ca.SX.sym("q", nq), ca.SX.sym("q1", nq), ca.SX.sym("v", nv), ca.SX.sym("w", nv)
+    dt = ca.SX.sym("dt")
+    parts: dict = {"integrate": [], "difference": [], "rates": [], "bracket": []}
+    for g, qi, vi in md.layout():
+        a, b = slice(qi[0], qi[-1] + 1), slice(vi[0], vi[-1] + 1)
+        if g is None:
+            parts["integrate"].append(q[a] + v[b] * dt)
+            parts["difference"].append(q1[a] - q[a])
+            parts["rates"].append(v[b])
+            parts["bracket"].append(ca.SX.zeros(1, 1))
+            continue
+        parts["integrate"].append(lie.integrate(g.kind, q[a], v[b] * dt))
+        parts["difference"].append(lie.difference(g.kind, q[a], q1[a]))
+        parts["rates"].append(lie.rates(g.kind, q[a], v[b]))
+        parts["bracket"].append(lie.bracket(g.kind, v[b], w[b]))
+    kinds = "plain" if not md.groups else ", ".join(sorted({g.kind for g in md.groups}))
+    add("integrate", [("q", q), ("v", v), ("dt", dt)], [("q_next", ca.vertcat(*parts["integrate"]))],
+        f"The configuration reached from q with the constant speeds v over dt: q exp(v dt) on each joint's "
+        f"group ({kinds}; unit quaternions stay unit), as Pinocchio's integrate.", "kinematics")
+    add("difference", [("q", q), ("q1", q1)], [("v", ca.vertcat(*parts["difference"]))],
+        "The speeds that take q to q1 in unit time: log(q^-1 q1) on each joint's group, as Pinocchio's difference.",
+        "kinematics")
+    add("configuration_rates", [("q", q), ("v", v)], [("q_dot", ca.vertcat(*parts["rates"]))],
+        "The coordinates' time derivatives for the speeds v (the kinematic map; v itself for plain coordinates).",
+        "kinematics")
+    add("lie_bracket", [("v", v), ("w", w)], [("vw", ca.vertcat(*parts["bracket"]))],
+        "The Lie bracket [v, w] of two speed vectors, joint by joint (zero for plain coordinates): the "
+        "commutator terms of Lie-group integrators.", "kinematics")
+
+
 def _output_functions(d: Derivation, sig, add) -> None:
     md = d.model
     sym = Symbols.of(md)
@@ -339,7 +383,10 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         "model": md.name,
         "doc": md.doc,
         "coordinates": [str(c.func) for c in md.q],
+        "speeds": md.speed_names,
         "independent_speeds": [str(v.args[0].func) + "_d" for v in md.independent_speeds],
+        "configuration": [{"joint": g.joint, "kind": g.kind, "q": qi, "v": vi} for g, qi, vi in md.layout()
+                          if g is not None],
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())
                    if meth == "lagrange"},
         "constraints": [c.name for c in md.constraints] + [h.name for h in md.holonomic_constraints],

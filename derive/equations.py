@@ -136,23 +136,23 @@ def sample_states(model: Model, rng: np.random.Generator, count: int, signals: S
             # scale non-zero parameters; zero defaults (angles, offsets) get an additive perturbation
             pvals = {s: v * rng.uniform(0.6, 1.4) if v != 0 else rng.uniform(-0.5, 0.5) for s, v in base.items()}
         pv = [pvals[s] for s in model.param_symbols]
-        q = rng.uniform(-spread, spread, len(model.q))
+        q = rng.uniform(-spread, spread, model.nv)  # tangent coordinates (the chart at the identity)
         if hol is not None:
             for _ in range(50):
                 solved = hol(q, pv)
                 if solved is not None:
                     q = solved
                     break
-                q = rng.uniform(-spread, spread, len(model.q))
+                q = rng.uniform(-spread, spread, model.nv)
             else:
                 raise ModelError(f"model {model.name!r}: no configuration satisfying the holonomic constraints was "
                                  "found in 50 random draws; is crosscheck_spread too large?")
-        qd = np.zeros(len(model.q))
+        qd = np.zeros(model.nv)
         qd[ind] = rng.normal(size=len(ind))
         if dep:
             Am = np.asarray(A_fn(q, pv), dtype=float)
             if np.linalg.cond(Am[:, dep]) > 1e12:
-                names = [str(model.q[i].func) + "_d" for i in dep]
+                names = [model.speed_names[i] for i in dep]
                 raise ModelError(f"model {model.name!r}: the constraints do not determine the dependent speeds "
                                  f"{names} (their block of A(q) is singular); choose other independent speeds")
             qd[dep] = np.linalg.solve(Am[:, dep], -Am[:, ind] @ qd[ind])
@@ -162,12 +162,12 @@ def sample_states(model: Model, rng: np.random.Generator, count: int, signals: S
 
 def _constraint_numerics(model: Model, signals):
     """A(q, p) as a callable, and a Newton solver for the dependent coordinates (or None)."""
-    fA = ca.Function("A", [signals.q, signals.p], [signals.A])
+    fA = signals.function("A", [signals.q, signals.p], [signals.A])
     if not model.holonomic_constraints:
         return (lambda q, p: fA(q, p).full()), None
-    dep = [model.q.index(c) for c in model.dependent_coordinates]
+    dep = [model.speed_index(c) for c in model.dependent_coordinates]
     f = signals.holonomic
-    fJ = ca.Function("f", [signals.q, signals.p], [f, ca.jacobian(f, signals.q)[:, dep]])
+    fJ = signals.function("f", [signals.q, signals.p], [f, ca.jacobian(f, signals.q)[:, dep]])
     guess = nominal_guess(model)
 
     def solve(q, p):
@@ -207,8 +207,8 @@ def nominal_guess(model: Model) -> list:
 
 def system_function(eqs: Equations, signals: Signals) -> Callable[..., tuple[np.ndarray, ...]]:
     """(q, qd, u, p) -> (K, r) as numpy arrays."""
-    f = ca.Function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
-                    [eqs.sx["matrix"], eqs.sx["rhs"]])
+    f = signals.function("system", [signals.q, signals.qd, signals.u[eqs.mode], signals.p],
+                             [eqs.sx["matrix"], eqs.sx["rhs"]])
     return lambda q, qd, u, p: tuple(np.asarray(v.full(), dtype=float) for v in f(q, qd, u, p))
 
 

@@ -67,7 +67,7 @@ def linearize(model: Model, eqs: Equations, sig: Signals) -> LinearModel:
     sym = Symbols.of(model)
     n, m = len(model.q), model.n_constraints
     ind, _ = model.speed_indices()
-    qdep = [model.q.index(c) for c in model.dependent_coordinates]
+    qdep = [model.speed_index(c) for c in model.dependent_coordinates]
     qind = [i for i in range(n) if i not in qdep]
     full = [sym.q[i] for i in qind] + [sym.qd[i] for i in ind]
     declared = [sym.plain(model, s) for s in lin.states]

@@ -110,7 +110,34 @@ class Joint:
     kind: str = "revolute"  # or "prismatic": the child slides along ``axis`` (``point`` fixed in the child)
 
 
-JOINT_KINDS = ("revolute", "prismatic")
+JOINT_KINDS = ("revolute", "prismatic", "spherical", "free")
+
+
+@dataclass
+class CoordinateGroup:
+    """Coordinates of one joint that are not its speeds' integrals (a unit quaternion or complex number).
+
+    ``kind`` is the Lie group of the joint's configuration, in the conventions of Pinocchio:
+
+    ============== ============================== =================================================
+    ``circle``     ``cos, sin`` (unit complex)    the angular rate (a continuous revolute joint)
+    ``quaternion`` ``qx, qy, qz, qw`` (unit)      the child's angular velocity in its own frame
+    ``free``       ``x, y, z, qx, qy, qz, qw``    the child's linear then angular velocity in its own frame
+    ============== ============================== =================================================
+    """
+
+    joint: str
+    kind: str
+    coordinates: list  # dynamic symbols, contiguous in Model.q
+    speeds: list[str]  # the names of its speeds
+
+    @property
+    def nq(self) -> int:
+        return len(self.coordinates)
+
+    @property
+    def nv(self) -> int:
+        return len(self.speeds)
 
 
 @dataclass
@@ -280,6 +307,7 @@ class Model:
         self.partition: Partition | None = None
         self.voltage_limit: sp.Symbol | None = None
         self.crosscheck_parameters: list[dict] = []
+        self.groups: list[CoordinateGroup] = []  # coordinates that are not integrals of speeds (quaternions)
         self.joint_info: dict[str, dict] = {}  # joint -> type, limits, effort and velocity bounds (URDF)
         self.source_file: Path | None = None  # the file the description was read from, when not derive/models/
 
@@ -432,6 +460,106 @@ class Model:
                 self.force(origin, -tau * axis, parent)
         return child_frame, origin
 
+    def spherical(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point,
+                  actuated: bool = False) -> ReferenceFrame:
+        """A spherical (ball) joint, declared once: a unit quaternion turns the child about ``point``.
+
+        The coordinates are ``<name>_qx, _qy, _qz, _qw`` (x y z w, as Pinocchio); the speeds are the
+        child's angular velocity relative to the parent in the child's frame (``<name>_wx, _wy, _wz``).
+        The joint carries Newton-Euler's reaction force (no moment) and makes the bodies a tree.
+
+        Parameters
+        ----------
+        name : str
+            Joint name (its effort inputs are ``tau_<name>_x, _y, _z``).
+        parent, child : str
+            Body names; ``parent`` may be ``"ground"``.
+        frame : ReferenceFrame
+            The joint frame, fixed in the parent: the child's frame at the identity quaternion.
+        point : Point
+            The centre of the joint, fixed in the parent (the child's origin for the recursive algorithms).
+        actuated : bool
+            Declare the effort inputs: a torque on the child in its own frame and its reaction on the parent.
+
+        Returns
+        -------
+        ReferenceFrame
+            The child's frame; declare the child body in it.
+        """
+        qx, qy, qz, qw = self.coordinates(" ".join(f"{name}_{c}" for c in ("qx", "qy", "qz", "qw")))
+        child_frame = ReferenceFrame(child)
+        child_frame.orient_quaternion(frame, [qw, qx, qy, qz])
+        self.joint(name, parent, child, point, kind="spherical")
+        self.groups.append(CoordinateGroup(name, "quaternion", [qx, qy, qz, qw], [f"{name}_w{c}" for c in "xyz"]))
+        if actuated:
+            taus = self.input(" ".join(f"tau_{name}_{c}" for c in "xyz"))
+            torque = taus[0] * child_frame.x + taus[1] * child_frame.y + taus[2] * child_frame.z
+            self.torque(torque, child)
+            if parent != GROUND:
+                self.torque(-torque, parent)
+        return child_frame
+
+    def free(self, name: str, child: str, frame: ReferenceFrame | None = None, point: Point | None = None,
+             parent: str = GROUND) -> tuple[ReferenceFrame, Point]:
+        """A free joint (a floating base), declared once: position and unit quaternion of the child.
+
+        The coordinates are ``<name>_x, _y, _z`` (the child's origin from ``point`` in ``frame``)
+        and ``<name>_qx, _qy, _qz, _qw``; the speeds are the child's linear velocity (of its origin)
+        and angular velocity, both in the child's frame (``<name>_vx`` ... ``<name>_wz``): Pinocchio's
+        free-flyer. No reactions; loads on the child (thrusts, contacts) are declared as usual.
+
+        Parameters
+        ----------
+        name : str
+            Joint name.
+        child : str
+            The floating body.
+        frame, point : ReferenceFrame, Point
+            Fixed in the parent (default: the inertial frame and origin).
+        parent : str
+            Default ``"ground"``.
+
+        Returns
+        -------
+        (ReferenceFrame, Point)
+            The child's frame and origin; declare the child body relative to them.
+        """
+        frame = frame if frame is not None else self.inertial
+        point = point if point is not None else self.origin
+        names = [f"{name}_{c}" for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+        coords = self.coordinates(" ".join(names))
+        x, y, z, qx, qy, qz, qw = coords
+        child_frame = ReferenceFrame(child)
+        child_frame.orient_quaternion(frame, [qw, qx, qy, qz])
+        origin = point.locatenew(child, x * frame.x + y * frame.y + z * frame.z)
+        self.joint(name, parent, child, origin, kind="free")
+        self.groups.append(CoordinateGroup(name, "free", coords, [f"{name}_{c}" for c in
+                                                                   ("vx", "vy", "vz", "wx", "wy", "wz")]))
+        return child_frame, origin
+
+    def continuous(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
+                   actuated: bool = True) -> ReferenceFrame:
+        """A revolute joint without limits in Pinocchio's coordinates: ``cos, sin`` of its angle.
+
+        The coordinates are ``<name>_c, <name>_s`` (a unit complex number), the speed ``<name>_w``;
+        otherwise as :meth:`revolute`.
+        """
+        c, s = self.coordinates(f"{name}_c {name}_s")
+        axis = _unit(axis, f"model {self.name!r}: continuous joint {name!r}")
+        child_frame = ReferenceFrame(child)
+        a = axis.to_matrix(frame)
+        K = sp.Matrix([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        # Rodrigues with cos and sin as coordinates: frame.dcm(child) = I + s K + (1 - c) K^2
+        child_frame.orient_explicit(frame, sp.eye(3) + s * K + (1 - c) * K * K)
+        self.joint(name, parent, child, point, axis=axis)
+        self.groups.append(CoordinateGroup(name, "circle", [c, s], [f"{name}_w"]))
+        if actuated:
+            (tau,) = self.input(f"tau_{name}")
+            self.torque(tau * axis, child)
+            if parent != GROUND:
+                self.torque(-tau * axis, parent)
+        return child_frame
+
     def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
         """No velocity of ``body``'s material point at ``point`` along ``direction``.
 
@@ -548,6 +676,55 @@ class Model:
     def qdd(self) -> list:
         return [qi.diff(T, 2) for qi in self.q]
 
+    def layout(self) -> list[tuple[CoordinateGroup | None, list[int], list[int]]]:
+        """Every coordinate block: (group or None for a plain coordinate, indices in q, indices in the speeds).
+
+        Speeds follow the coordinates' order, a group's block standing where its coordinates stand.
+        """
+        group_of = {c: g for g in self.groups for c in g.coordinates}
+        out: list = []
+        i = v = 0
+        while i < len(self.q):
+            g = group_of.get(self.q[i])
+            if g is None:
+                out.append((None, [i], [v]))
+                i, v = i + 1, v + 1
+                continue
+            if self.q[i:i + g.nq] != g.coordinates:
+                raise ModelError(f"model {self.name!r}: the coordinates of joint {g.joint!r} must stay together, "
+                                 f"in order ({[str(c.func) for c in g.coordinates]})")
+            out.append((g, list(range(i, i + g.nq)), list(range(v, v + g.nv))))
+            i, v = i + g.nq, v + g.nv
+        return out
+
+    @property
+    def nv(self) -> int:
+        """The number of speeds (the number of coordinates unless a joint has a quaternion)."""
+        return len(self.q) - sum(g.nq - g.nv for g in self.groups)
+
+    @property
+    def speed_names(self) -> list[str]:
+        """The speeds' names: ``<coordinate>_d`` for a plain coordinate, the group's own for a joint's block."""
+        return [name for g, qi, _ in self.layout()
+                for name in (g.speeds if g is not None else [f"{self.q[qi[0]].func}_d"])]
+
+    @property
+    def tangent_names(self) -> list[str]:
+        """Names of the tangent coordinates the methods differentiate in: a plain coordinate's own,
+        a joint's speeds' for its chart offsets."""
+        return [name for g, qi, _ in self.layout()
+                for name in (g.speeds if g is not None else [str(self.q[qi[0]].func)])]
+
+    def speed_index(self, coordinate) -> int:
+        """The speed (and tangent-space) index of a plain coordinate (a clear error for a quaternion entry)."""
+        for g, qi, vi in self.layout():
+            if self.q[qi[0]] == coordinate and g is None:
+                return vi[0]
+            if g is not None and coordinate in g.coordinates:
+                raise ModelError(f"model {self.name!r}: {coordinate} is a coordinate of the {g.kind} joint {g.joint!r}, "
+                                 "which has no speed of its own; name a plain coordinate")
+        raise ModelError(f"model {self.name!r}: {coordinate} is not one of the coordinates")
+
     @property
     def dependent_coordinates(self) -> list:
         return [h.dependent for h in self.holonomic_constraints]
@@ -587,8 +764,9 @@ class Model:
 
         Without constraints every speed is independent.
         """
-        n = len(self.q)
-        ind = [self.qd.index(v) for v in self.independent_speeds] if self.n_constraints else list(range(n))
+        n = self.nv
+        ind = [self.speed_index(self.q[self.qd.index(v)]) for v in self.independent_speeds] \
+            if self.n_constraints else list(range(n))
         return ind, [i for i in range(n) if i not in ind]
 
     @property
@@ -624,7 +802,7 @@ class Model:
         """
         exprs = [self.constraint_velocity(c) for c in self.constraints]
         if not exprs:
-            return sp.zeros(0, len(self.q))
+            return sp.zeros(0, len(self.q))  # SymPy rows are in the coordinates' rates (plain models only)
         return sp.Matrix(exprs).jacobian(self.qd)
 
     def inertia_matrix(self, b: Body) -> sp.Matrix | None:
@@ -646,7 +824,8 @@ class Model:
             raise ModelError(f"{where}: no generalized coordinates declared")
         if not self.bodies:
             raise ModelError(f"{where}: no bodies declared")
-        n, m = len(self.q), self.n_constraints
+        n, m = self.nv, self.n_constraints
+        self.layout()  # each joint's coordinates together
         if m >= n:
             raise ModelError(f"{where}: {m} constraints for {n} speeds leave no motion (need fewer constraints than speeds)")
         if m and len(self.independent_speeds) != n - m:

@@ -101,8 +101,8 @@ def _mass_functions(lag: Equations, signals: spatial.Signals):
     """M(q, p) and the equations' own matrix M_eff(q, qd, p) (at qdd = 0) as numeric callables."""
     import casadi as ca
 
-    fm = ca.Function("M", [signals.q, signals.p], [lag.sx["M"]])
-    fe = ca.Function("M_eff", [signals.q, signals.qd, signals.p],
+    fm = signals.function("M", [signals.q, signals.p], [lag.sx["M"]])
+    fe = signals.function("M_eff", [signals.q, signals.qd, signals.p],
                      [ca.substitute(lag.sx["M_eff"], signals.qdd, 0 * signals.qdd)])
     return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
 

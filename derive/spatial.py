@@ -30,6 +30,7 @@ import sympy as sp
 from sympy.physics.mechanics import Point, ReferenceFrame
 from sympy.physics.vector import Dyadic, Vector
 
+from . import lie
 from .equations import Equations, Symbols, mode_inputs, mode_loads
 from .model import GROUND, Model, ModelError, T
 from .sym2casadi import SympyToCasADi
@@ -41,7 +42,14 @@ class NotApplicable(ModelError):
 
 @dataclass
 class Signals:
-    """The CasADi symbols every derived and emitted function draws its inputs from."""
+    """The CasADi symbols every derived and emitted function draws its inputs from.
+
+    For a model with quaternion (or ``cos, sin``) coordinates, ``q`` holds the *tangent*
+    coordinates the methods differentiate in (one per speed: the plain coordinates themselves and
+    each joint's chart offsets, :mod:`derive.lie`), ``qconf`` the configuration an emitted function
+    takes (the plain coordinates are the same symbols), and :meth:`emitted` sets the offsets to
+    zero; derive-time checks evaluate the chart centred at the identity (:meth:`internal`).
+    """
 
     q: ca.SX
     qd: ca.SX
@@ -53,19 +61,71 @@ class Signals:
     A: ca.SX | None = None  # constraint rows, Adot qd and holonomic residuals (set by derive_all)
     Adot_qd: ca.SX | None = None
     holonomic: ca.SX | None = None
+    qconf: ca.SX | None = None  # the configuration (nq), when it is not q
+    delta: ca.SX | None = None  # the charts' offsets (part of q), zero in every emitted function
+    qc: ca.SX | None = None  # the charts' centres (part of qconf)
+    qc_neutral: list = field(default_factory=list)  # the identity configuration of qc
 
     @classmethod
     def of(cls, model: Model, modes: list[str]) -> Signals:
-        n = len(model.q)
-        q, qd, qdd = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("qdd", n)
-        p = ca.SX.sym("p", len(model.parameters))
         inputs = {mode: mode_inputs(model, mode) for mode in modes}
         u = {mode: ca.SX.sym("u", len(ins)) for mode, ins in inputs.items()}
+        p = ca.SX.sym("p", len(model.parameters))
         sym = Symbols.of(model)
-        base = {s: q[i] for i, s in enumerate(sym.q)}
-        base.update({s: qd[i] for i, s in enumerate(sym.qd)})
-        base.update({s: p[i] for i, s in enumerate(model.param_symbols)})
-        return cls(q, qd, qdd, p, u, base, inputs)
+        if not model.groups:
+            n = len(model.q)
+            q, qd, qdd = ca.SX.sym("q", n), ca.SX.sym("qd", n), ca.SX.sym("qdd", n)
+            base = {s: q[i] for i, s in enumerate(sym.q)}
+            base.update({s: qd[i] for i, s in enumerate(sym.qd)})
+            base.update({s: p[i] for i, s in enumerate(model.param_symbols)})
+            return cls(q, qd, qdd, p, u, base, inputs)
+        nv = model.nv
+        qd, qdd = ca.SX.sym("qd", nv), ca.SX.sym("qdd", nv)
+        xs: list = [None] * nv
+        conf: list = [None] * len(model.q)
+        deltas, centres, neutral = [], [], []
+        base = {s: p[i] for i, s in enumerate(model.param_symbols)}
+        for g, qi, vi in model.layout():
+            if g is None:
+                s = ca.SX.sym(f"q_{qi[0]}")
+                xs[vi[0]], conf[qi[0]] = s, s
+                base[sym.q[qi[0]]], base[sym.qd[qi[0]]] = s, qd[vi[0]]
+                continue
+            c = ca.vertcat(*[ca.SX.sym(f"q_{i}") for i in qi])
+            d = ca.vertcat(*[ca.SX.sym(f"dq_{i}") for i in vi])
+            at = lie.chart(g.kind, c, d)
+            rate = ca.jtimes(at, d, qd[vi[0]:vi[-1] + 1])  # exact along the chart, at any offset
+            for k, i in enumerate(qi):
+                conf[i] = c[k]
+                base[sym.q[i]], base[sym.qd[i]] = at[k], rate[k]
+            for k, i in enumerate(vi):
+                xs[i] = d[k]
+            deltas.append(d)
+            centres.append(c)
+            neutral += lie.neutral(g.kind)
+        return cls(ca.vertcat(*xs), qd, qdd, p, u, base, inputs, qconf=ca.vertcat(*conf), delta=ca.vertcat(*deltas),
+                   qc=ca.vertcat(*centres), qc_neutral=neutral)
+
+    @property
+    def q_in(self) -> ca.SX:
+        """The configuration an emitted function takes (``q`` unless the model has quaternions)."""
+        return self.q if self.qconf is None else self.qconf
+
+    def emitted(self, exprs: list) -> list:
+        """The expressions at the charts' centres (offsets zero): functions of ``q_in``."""
+        if self.delta is None:
+            return exprs
+        return ca.substitute(exprs, [self.delta], [ca.SX.zeros(self.delta.shape)])
+
+    def internal(self, exprs: list) -> list:
+        """The expressions in the chart centred at the identity: functions of ``q`` alone (derive-time checks)."""
+        if self.qc is None:
+            return exprs
+        return ca.substitute(exprs, [self.qc], [ca.SX(ca.DM(self.qc_neutral))])
+
+    def function(self, name: str, ins: list, outs: list, *args) -> ca.Function:
+        """A derive-time function of the signals (the chart centred at the identity)."""
+        return ca.Function(name, ins, self.internal(list(outs)), *args)
 
     def converter(self, d_or_mode: Any, mode: str | None = None) -> SympyToCasADi:
         """Converter for plain-symbol expressions of a mode (``converter(d, mode)`` also accepted)."""
@@ -86,7 +146,8 @@ class Lowering:
         self.plain.update({model.q[i].diff(T): self.sym.qd[i] for i in range(n)})
         self.plain.update({model.q[i]: self.sym.q[i] for i in range(n)})
         conv = sig.converter(mode)
-        conv.mapping.update({s: sig.qdd[i] for i, s in enumerate(self.sym.qdd)})
+        # second derivatives of plain coordinates only (a quaternion's are not signals)
+        conv.mapping.update({self.sym.qdd[qi[0]]: sig.qdd[vi[0]] for g, qi, vi in model.layout() if g is None})
         self.conv = conv
         self._rot: dict = {model.frame: ca.SX.eye(3)}
 
@@ -198,7 +259,7 @@ class Kinematics:
             a0 = bk.aG0 + ca.cross(bk.alpha0, r) + ca.cross(bk.w, ca.jtimes(r, q, qd))
             rows.append(ca.dot(d, v))
             bias.append(ca.dot(ca.jtimes(d, q, qd), v) + ca.dot(d, a0))
-        n = len(md.q)
+        n = md.nv
         if md.holonomic_constraints:
             f = self.holonomic()
             for i in range(f.shape[0]):
@@ -309,7 +370,7 @@ def _split(rows: ca.SX, unknowns: ca.SX) -> tuple[ca.SX, ca.SX]:
 def lagrange(kin: Kinematics) -> Equations:
     md, sig = kin.model, kin.sig
     q, qd, qdd, u = sig.q, sig.qd, sig.qdd, sig.u[kin.mode]
-    n, m = len(md.q), kin.A.shape[0]
+    n, m = md.nv, kin.A.shape[0]
     Tk = kin.kinetic_energy()
     M, grad_qd = ca.hessian(Tk, qd)
     G = ca.gradient(Tk, q)
@@ -333,7 +394,7 @@ def lagrange(kin: Kinematics) -> Equations:
 def kane(kin: Kinematics) -> Equations:
     md, sig = kin.model, kin.sig
     qdd = sig.qdd
-    n, m = len(md.q), kin.A.shape[0]
+    n, m = md.nv, kin.A.shape[0]
     Fr = kin.generalized_loads()
     Frs = ca.SX.zeros(n, 1)
     for bk in kin.bodies.values():
@@ -393,10 +454,10 @@ def _is_planar(md: Model, kin: Kinematics, rng: np.random.Generator) -> bool:
     """Every body turns about z only and moves in the xy plane (checked at random states)."""
     sig = kin.sig
     off = ca.vertcat(*[ca.vertcat(bk.w[0], bk.w[1], bk.vG[2]) for bk in kin.bodies.values()])
-    f = ca.Function("off_plane", [sig.q, sig.qd, sig.p], [off])
+    f = sig.function("off_plane", [sig.q, sig.qd, sig.p], [off])
     pv = np.array([p.default for p in md.parameters]) * rng.uniform(0.6, 1.4, len(md.parameters))
     for _ in range(3):
-        val = np.asarray(f(rng.uniform(-3, 3, len(md.q)), rng.normal(size=len(md.q)), pv))
+        val = np.asarray(f(rng.uniform(-3, 3, md.nv), rng.normal(size=md.nv), pv))
         if np.max(np.abs(val), initial=0.0) > 1e-12:
             return False
     return True
@@ -406,7 +467,7 @@ def newton_euler(kin: Kinematics) -> Equations:
     """Newton-Euler with the reactions as unknowns (see the module docstring)."""
     md, sig = kin.model, kin.sig
     qdd = sig.qdd
-    n, m = len(md.q), kin.A.shape[0]
+    n, m = md.nv, kin.A.shape[0]
     planar = not md.is_spatial and _is_planar(md, kin, np.random.default_rng(3))
     lam = ca.SX.sym("lam", m)
     loads = [(body, rP, vec) for body, rP, vec in kin.loads]
@@ -426,7 +487,14 @@ def newton_euler(kin: Kinematics) -> Equations:
         k += 1
     extra = []
     for j in md.joints:
+        if j.kind == "free":
+            continue  # transmits nothing
         rJ = kin.position(j.point)
+        if j.kind == "spherical":  # the force only
+            R = ca.SX.sym(f"{j.name}_R", 3)
+            extra.append(R)
+            loads += [(j.child, rJ, R), (j.parent, rJ, -R)]
+            continue
         if planar:
             if j.kind == "prismatic":
                 raise NotApplicable(f"model {md.name!r}: prismatic joint {j.name!r} in a planar model: planar "
@@ -508,7 +576,7 @@ METHODS = {"newton_euler": newton_euler, "lagrange": lagrange, "kane": kane}
 def _check_dependents(model: Model, kin: Kinematics) -> None:
     """The constraints must determine the dependent coordinates and speeds (structurally)."""
     if model.holonomic_constraints:
-        qdep = [model.q.index(c) for c in model.dependent_coordinates]
+        qdep = [model.speed_index(c) for c in model.dependent_coordinates]
         J = ca.jacobian(kin.holonomic(), kin.sig.q)[:, qdep]
         if ca.sprank(J.sparsity()) < len(qdep):
             raise ModelError(f"model {model.name!r}: the holonomic constraints "

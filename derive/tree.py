@@ -436,19 +436,19 @@ def build(model: Model, sig: Signals, mode: str) -> Tree:
                            f"{'the ground' if pb == GROUND else repr(pb)}")
         for k in coords:
             if k in owner:
-                raise NotATree(f"coordinate {model.q[k].func} moves both body {owner[k]!r} and body {b!r} relative to "
+                raise NotATree(f"coordinate {model.tangent_names[k]} moves both body {owner[k]!r} and body {b!r} relative to "
                                "their parents")
             owner[k] = b
         vJ = ca.vertcat(_angular(E, q, qd), E @ ca.jtimes(r, q, qd))
         S = ca.jacobian(vJ, qd[coords]) if coords else ca.SX(6, 0)
-        S = _constant_in(S, q, coords, sig.p, model)
+        S = _constant_in(S, q, coords, sig, model)
         cJ = ca.jtimes(S @ qd[coords], q, qd) if ca.depends_on(S, q) else None
         inertia = _spatial_inertia(model, b, origin[b], frames)
         if ca.depends_on(inertia.h, q):
             raise NotATree(f"the origin of body {b!r} (its joint's point) is not fixed in it: a revolute joint's point "
                            "lies on its axis, a prismatic joint's moves with the child")
         links.append(Link(b, index[pb] if pb != GROUND else -1, coords, E, r, S, cJ, inertia, loads.get(b)))
-    missing = [str(model.q[k].func) for k in range(n) if k not in owner]
+    missing = [model.tangent_names[k] for k in range(n) if k not in owner]
     if missing:
         raise NotATree(f"coordinates {missing} move no body relative to its parent")
     g = low.vector(model.gravity_field) if model.gravity_field is not None else None
@@ -468,7 +468,7 @@ def _angular(E: ca.SX, q: ca.SX, qd: ca.SX) -> ca.SX:
     return ca.vertcat(W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]) / 2
 
 
-def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) -> ca.SX:
+def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], sig: Signals, model: Model) -> ca.SX:
     """S with every coordinate it does not depend on set to zero (exact then: e.g. cos^2 + sin^2 folds).
 
     Independence is tested numerically at random configurations and parameters; the
@@ -476,7 +476,7 @@ def _constant_in(S: ca.SX, q: ca.SX, coords: list[int], p: ca.SX, model: Model) 
     """
     if not ca.depends_on(S, q):
         return S
-    f = ca.Function("S", [q, p], [S])
+    f = sig.function("S", [q, sig.p], [S])
     rng = np.random.default_rng(11)
     base = np.array([prm.default for prm in model.parameters])
     fixed = []

@@ -25,6 +25,10 @@
 #include "control_gram.h"
 #include "motor_voltage.h"
 #include "limit_forces.h"
+#include "integrate.h"
+#include "difference.h"
+#include "configuration_rates.h"
+#include "lie_bracket.h"
 #include "parameter_domain.h"
 
 #endif /* HOMER_H */

@@ -228,7 +228,7 @@ def test_compiled_library_backend(copy):
 
     (copy / "libleonard.so.sha256").write_text("0" * 64 + "  other.c\n")  # built from other C sources: ignored
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
-    with pytest.raises(GeneratedModelError, match=r"not built from the current constraint_bias.c, .* and \d+ more"):
+    with pytest.raises(GeneratedModelError, match=r"not built from the current configuration_rates.c, constraint_bias.c, .* and \d+ more"):
         runtime.load("leonard", root=copy.parent, backend="lib")
 
 
