@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", help="model name of a URDF file (default: the robot's name)")
     ap.add_argument("--mimic", choices=["error", "independent"], default="error",
                     help="URDF <mimic> joints: refuse them, or derive them as independent joints (Pinocchio's default)")
+    ap.add_argument("--floating", action="store_true",
+                    help="URDF: a free-flying base (Pinocchio's free-flyer: position, quaternion x y z w; body-frame speeds)")
     args = ap.parse_args(argv)
     if args.samples < 20:
         ap.error("--samples must be at least 20")
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             if source is not None:
                 from . import urdf
 
-                model = urdf.load(source, name=args.name, mimic=args.mimic)
+                model = urdf.load(source, name=args.name, mimic=args.mimic, floating=args.floating)
                 name = model.name
             else:
                 model = load_model(name)

@@ -107,7 +107,7 @@ def chart(kind: str, q0: ca.SX, d: ca.SX) -> ca.SX:
     """The configuration ``q0 * c(d)`` of a joint's chart centred at ``q0`` (normalized there)."""
     if kind == "circle":
         z0 = _unit(q0)
-        dz = ca.vertcat(1, d[0] / 2) / ca.sqrt(1 + d[0] * d[0] / 4)
+        dz = ca.vertcat(1, d[0]) / ca.sqrt(1 + d[0] * d[0])  # an angle of atan(d) = d + O(d^3)
         return ca.vertcat(z0[0] * dz[0] - z0[1] * dz[1], z0[1] * dz[0] + z0[0] * dz[1])
     if kind == "quaternion":
         return quat_mul(_unit(q0), _chart_rotation(d))

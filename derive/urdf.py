@@ -33,11 +33,12 @@ from sympy.physics.mechanics import Point, ReferenceFrame, inertia
 from .model import GROUND, Model, ModelError
 
 MIMIC = ("error", "independent")
+ROOT = "root_joint"  # the free-flyer's name in Pinocchio's buildModelFromUrdf
 SNAP = 1e-12
 
 
-def load(path: str | Path, name: str | None = None, mimic: str = "error") -> Model:
-    """The model of a URDF robot on a fixed base.
+def load(path: str | Path, name: str | None = None, mimic: str = "error", floating: bool = False) -> Model:
+    """The model of a URDF robot, on a fixed base or (``floating``) a free-flying one.
 
     Parameters
     ----------
@@ -48,6 +49,9 @@ def load(path: str | Path, name: str | None = None, mimic: str = "error") -> Mod
     mimic : {"error", "independent"}
         What to do with ``<mimic>`` joints: refuse them (default), or derive them as independent
         joints, as Pinocchio's ``buildModelFromUrdf`` does by default.
+    floating : bool
+        Give the root link a free joint ``root_joint`` first (Pinocchio's free-flyer: position,
+        then the unit quaternion x y z w; linear then angular velocity in the root link's frame).
 
     Returns
     -------
@@ -65,7 +69,7 @@ def load(path: str | Path, name: str | None = None, mimic: str = "error") -> Mod
                                   build_collision_scene_graph=False, load_collision_meshes=False)
     except Exception as exc:  # the parser's own errors name the XML problem
         raise ModelError(f"{path}: not a readable URDF ({type(exc).__name__}: {exc})") from exc
-    model = _Builder(urdf.robot, name or _identifier(urdf.robot.name), path.name, mimic).model
+    model = _Builder(urdf.robot, name or _identifier(urdf.robot.name), path.name, mimic, floating).model
     model.source_file = path
     return model
 
@@ -85,7 +89,7 @@ def _snap(a: np.ndarray) -> np.ndarray:
 class _Builder:
     """Walks the URDF tree once, declaring frames, points, bodies, joints and inputs."""
 
-    def __init__(self, robot, name: str, file: str, mimic: str) -> None:
+    def __init__(self, robot, name: str, file: str, mimic: str, floating: bool = False) -> None:
         self.robot, self.file, self.mimic = robot, file, mimic
         self.links = {lk.name: lk for lk in robot.links}
         self.children: dict[str, list] = {}
@@ -102,13 +106,11 @@ class _Builder:
         seen: dict[str, str] = {}
         for j in self.movable:  # coordinates and inputs are named after the joints
             ident = _identifier(j.name)
-            if ident in seen or ident == "g":
-                raise ModelError(f"{file}: joints {seen.get(ident, 'g (gravity)')!r} and {j.name!r} both name "
-                                 f"the coordinate {ident!r}; rename one of them")
+            if ident in seen or ident == "g" or (floating and ident == ROOT):
+                raise ModelError(f"{file}: joints {seen.get(ident, 'g (gravity)' if ident == 'g' else ROOT)!r} and "
+                                 f"{j.name!r} both name the coordinate {ident!r}; rename one of them")
             seen[ident] = j.name
         self.g = self.md.parameter("g", 9.81, "m/s^2", "gravity (along -z of the root frame)")
-        names = [_identifier(j.name) for j in self.movable]
-        self.q = dict(zip((j.name for j in self.movable), self.md.coordinates(" ".join(names)))) if names else {}
         N, O = self.md.inertial_frame("N")
         self.md.gravity(-self.g * N.z)
         # per link: its frame, its origin point, the body that carries it (GROUND for the base)
@@ -117,6 +119,11 @@ class _Builder:
         self.carrier: dict[str, str] = {roots[0]: GROUND}
         self.merged: dict[str, list] = {}  # body -> [(link, R link->body, p link origin in body)]
         self.pose: dict[str, tuple] = {roots[0]: (np.eye(3), np.zeros(3))}
+        if floating:  # the root link flies: Pinocchio's free-flyer, first
+            root = roots[0]
+            self.frame[root], self.origin[root] = self.md.free(ROOT, root)
+            self.carrier[root] = root
+            self.merged[root] = [root]
         for j in self._dfs(roots[0]):
             self._joint(j)
         for body in [c for c in self.merged]:
@@ -139,11 +146,7 @@ class _Builder:
             if j.type == "floating" or j.type == "planar":
                 raise ModelError(f"{self.file}: joint {j.name!r} is {j.type}; joints with several coordinates "
                                  "(a floating base) are not supported by the URDF import yet")
-            if j.type == "continuous":
-                raise ModelError(f"{self.file}: joint {j.name!r} is continuous: Pinocchio gives it two coordinates "
-                                 "(cos, sin), which the URDF import does not support yet; declare it revolute with "
-                                 "limits to derive it with one angle")
-            if j.type not in ("revolute", "prismatic"):
+            if j.type not in ("revolute", "prismatic", "continuous"):
                 raise ModelError(f"{self.file}: joint {j.name!r} has the unknown type {j.type!r}")
             if j.mimic is not None and self.mimic == "error":
                 raise ModelError(f"{self.file}: joint {j.name!r} mimics {j.mimic.joint!r}; pass mimic='independent' "
@@ -169,11 +172,15 @@ class _Builder:
             raise ModelError(f"{self.file}: joint {j.name!r} has the zero axis")
         axis = axis / np.linalg.norm(axis)
         a = _vector(axis, jf)
-        qi, parent_body = self.q[j.name], self.carrier[j.parent]
-        if j.type == "revolute":
-            child_frame = self.md.revolute(_identifier(j.name), parent_body, j.child, jf, jp, a, qi)
+        parent_body, ident = self.carrier[j.parent], _identifier(j.name)
+        if j.type == "continuous":  # Pinocchio's unbounded revolute joint: cos and sin of the angle
+            child_frame = self.md.continuous(ident, parent_body, j.child, jf, jp, a)
+            child_origin = jp
+        elif j.type == "revolute":
+            child_frame = self.md.revolute(ident, parent_body, j.child, jf, jp, a, self.md.coordinates(ident)[0])
             child_origin = jp
         else:
+            qi = self.md.coordinates(ident)[0]
             child_frame, child_origin = self.md.prismatic(_identifier(j.name), parent_body, j.child, jf, jp, a, qi)
         self.frame[j.child], self.origin[j.child], self.carrier[j.child] = child_frame, child_origin, j.child
         self.pose[j.child] = (np.eye(3), np.zeros(3))

@@ -82,7 +82,7 @@ def _derive(args: argparse.Namespace) -> int:
     models = [str(Path(m).resolve()) if m.endswith(".urdf") else m for m in args.models]  # derive runs in the repo
     cmd = [sys.executable, "-m", "derive", *models, *(["--force"] if args.force else []),
            *(["--out", str(args.out.resolve())] if args.out else []), *(["--name", args.name] if args.name else []),
-           *(["--mimic", args.mimic] if args.mimic else [])]
+           *(["--mimic", args.mimic] if args.mimic else []), *(["--floating"] if args.floating else [])]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
     return subprocess.call(cmd, cwd=REPO, env=env)
 
@@ -163,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="model name of a URDF file (default: the robot's name)")
     p.add_argument("--mimic", choices=["error", "independent"], default=None,
                    help="URDF <mimic> joints: refuse them (default), or derive them as independent joints")
+    p.add_argument("--floating", action="store_true",
+                   help="URDF: a free-flying base (Pinocchio's free-flyer: position, quaternion x y z w; body-frame speeds)")
     p.set_defaults(func=_derive)
     p = sub.add_parser("new", help="write a commented model skeleton into derive/models/NAME.py")
     p.add_argument("name", metavar="NAME", help="model name (lower case, digits, underscores)")

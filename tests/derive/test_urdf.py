@@ -131,7 +131,6 @@ def test_mimic_joints_are_a_clear_error():
 
 
 @pytest.mark.parametrize("kind, message", [
-    ("continuous", "continuous: Pinocchio gives it two coordinates"),
     ("floating", "floating; joints with several coordinates"),
     ("screw", "unknown type 'screw'"),
 ])
