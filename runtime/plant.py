@@ -159,7 +159,7 @@ def reduced_rates(forward_dynamics: Callable, constraint_matrix: Callable | None
     ``forward_dynamics(q, qd, u, p)`` and ``constraint_matrix(q, p)`` (``None`` without
     constraints) are CasADi functions, or numpy callables for a numeric ``z``.
     """
-    n_q = len(independent) + len(dependent)
+    n_q = z.shape[0] - len(independent)
     q, nu = z[:n_q], z[n_q:]
     A = constraint_matrix(q, p) if constraint_matrix is not None else None
     qd = full_speeds(A, nu, independent, dependent)
@@ -218,33 +218,40 @@ def reduced_state_dynamics(forward_dynamics: ca.Function, constraint_matrix: ca.
 class ConstrainedPlant:
     """Constrained dynamics of a generated model in the state ``z = [q; nu]``.
 
+    A model with quaternion (or ``cos, sin``) coordinates has fewer speeds than coordinates
+    (manifest ``speeds``, ``configuration``): its RK4 step is the Runge-Kutta-Munthe-Kaas one on
+    the configuration's Lie group (the generated ``integrate`` and ``lie_bracket``), fourth order,
+    with unit quaternions kept unit.
+
     Parameters
     ----------
     model : GeneratedModel
         Needs ``forward_dynamics`` and, when the manifest lists constraints,
-        ``constraint_matrix``. Independent speeds are named ``<coordinate>_d``.
+        ``constraint_matrix``. Independent speeds are named as in the manifest's ``speeds``.
 
     Attributes
     ----------
-    n_q, n_nu, n_u, n_p : int
-        Sizes of ``q``, ``nu``, the input and the parameter vector.
+    n_q, n_v, n_nu, n_u, n_p : int
+        Sizes of ``q``, of all speeds, of ``nu``, of the input and of the parameter vector.
     independent, dependent : list of int
-        Indices in ``q`` of the coordinates whose rates are / are not independent.
+        Indices in the speeds of the independent / dependent ones.
     """
 
     def __init__(self, model: GeneratedModel) -> None:
         man = model.manifest
         self.model = model
         coords = list(man["coordinates"])
-        speeds = list(man.get("independent_speeds") or [c + "_d" for c in coords])
-        try:
-            self.independent = [coords.index(s[:-2]) for s in speeds if s.endswith("_d")]
-        except ValueError:
-            self.independent = []
-        if len(self.independent) != len(speeds):
-            raise ValueError(f"{model.name}: independent speeds {speeds} are not '<coordinate>_d' of {coords}")
-        self.dependent = [i for i in range(len(coords)) if i not in self.independent]
-        self.n_q, self.n_nu = len(coords), len(speeds)
+        all_speeds = list(man.get("speeds") or [c + "_d" for c in coords])
+        speeds = list(man.get("independent_speeds") or all_speeds)
+        unknown = [s for s in speeds if s not in all_speeds]
+        if unknown:
+            raise ValueError(f"{model.name}: independent speeds {unknown} are not among the speeds {all_speeds}")
+        self.independent = [all_speeds.index(s) for s in speeds]
+        self.dependent = [i for i in range(len(all_speeds)) if i not in self.independent]
+        self.n_q, self.n_v, self.n_nu = len(coords), len(all_speeds), len(speeds)
+        self._group = bool(man.get("configuration"))
+        self._integrate = model.function("integrate").sx if self._group else None
+        self._bracket = model.function("lie_bracket").sx if self._group else None
         self.n_p = len(model.params)
         self._fd = model.function("forward_dynamics").sx
         self.n_u = self._fd.size1_in(2)
@@ -290,7 +297,35 @@ class ConstrainedPlant:
     def rk4(self, z: Symbolic, u: Symbolic, p: Symbolic, h: float, n: int) -> Symbolic:
         """``n`` RK4 steps of size ``h`` with the input held (symbolic or numeric ``z``)."""
         rate = self.rhs_numeric if isinstance(z, np.ndarray) else self.rhs
-        return rk4(lambda zz: rate(zz, u, p), z, h, n)
+        if not self._group:
+            return rk4(lambda zz: rate(zz, u, p), z, h, n)
+        numeric = isinstance(z, np.ndarray)
+        z = ca.DM(z) if numeric else z
+        for _ in range(int(n)):
+            z = self._munthe_kaas(z, u, p, h)
+        return np.asarray(z).ravel() if numeric else z
+
+    def _munthe_kaas(self, z, u, p, h):
+        """One RKMK4 step: the classical tableau in the Lie algebra at ``q``, ``q exp(theta)``.
+
+        With ``q(t) = q exp(theta(t))`` and body-frame speeds ``v``, ``theta' = dexp^-1(v) = v +
+        [theta, v] / 2 + [theta, [theta, v]] / 12 + O(theta^4)``: enough for order four.
+        """
+        q, nu = z[:self.n_q], z[self.n_q:]
+        br = self._bracket
+        ks, accs = [], []
+        theta = ca.DM.zeros(self.n_v) if isinstance(z, ca.DM) else ca.SX.zeros(self.n_v)
+        for c, prev in ((0.0, None), (0.5, 0), (0.5, 1), (1.0, 2)):
+            if prev is not None:
+                theta = c * h * ks[prev]
+            qs = self._integrate(q, theta, 1.0) if prev is not None else q
+            nus = nu + c * h * accs[prev] if prev is not None else nu
+            rate, v = reduced_rates(self._fd, self._A, ca.vertcat(qs, nus), u, p, self.independent, self.dependent)
+            b = br(theta, v)
+            ks.append(v + b / 2 + br(theta, b) / 12)
+            accs.append(rate[self.n_v:])
+        step = h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+        return ca.vertcat(self._integrate(q, step, 1.0), nu + h / 6 * (accs[0] + 2 * accs[1] + 2 * accs[2] + accs[3]))
 
     def residual(self, z: Symbolic, p: Symbolic) -> Symbolic:
         """``max |A(q) qd|`` at the state (exactly 0 without constraints)."""
