@@ -526,6 +526,7 @@ class Model:
         """
         frame = frame if frame is not None else self.inertial
         point = point if point is not None else self.origin
+        assert point is not None  # the inertial frame declares the origin
         names = [f"{name}_{c}" for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
         coords = self.coordinates(" ".join(names))
         x, y, z, qx, qy, qz, qw = coords

@@ -312,20 +312,22 @@ class ConstrainedPlant:
         [theta, v] / 2 + [theta, [theta, v]] / 12 + O(theta^4)``: enough for order four.
         """
         q, nu = z[:self.n_q], z[self.n_q:]
-        br = self._bracket
-        ks, accs = [], []
+        br, integrate = self._bracket, self._integrate
+        assert br is not None and integrate is not None  # models with configuration groups only
+        ks: list = []
+        accs: list = []
         theta = ca.DM.zeros(self.n_v) if isinstance(z, ca.DM) else ca.SX.zeros(self.n_v)
         for c, prev in ((0.0, None), (0.5, 0), (0.5, 1), (1.0, 2)):
             if prev is not None:
                 theta = c * h * ks[prev]
-            qs = self._integrate(q, theta, 1.0) if prev is not None else q
+            qs = integrate(q, theta, 1.0) if prev is not None else q
             nus = nu + c * h * accs[prev] if prev is not None else nu
             rate, v = reduced_rates(self._fd, self._A, ca.vertcat(qs, nus), u, p, self.independent, self.dependent)
             b = br(theta, v)
             ks.append(v + b / 2 + br(theta, b) / 12)
             accs.append(rate[self.n_v:])
         step = h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
-        return ca.vertcat(self._integrate(q, step, 1.0), nu + h / 6 * (accs[0] + 2 * accs[1] + 2 * accs[2] + accs[3]))
+        return ca.vertcat(integrate(q, step, 1.0), nu + h / 6 * (accs[0] + 2 * accs[1] + 2 * accs[2] + accs[3]))
 
     def residual(self, z: Symbolic, p: Symbolic) -> Symbolic:
         """``max |A(q) qd|`` at the state (exactly 0 without constraints)."""
