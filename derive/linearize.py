@@ -63,6 +63,10 @@ def linearize(model: Model, eqs: Equations, sig: Signals) -> LinearModel:
     lin = model.linearization
     if lin is None:
         raise ModelError(f"model {model.name!r} declares no nominal trajectory to linearize about")
+    if model.groups:
+        raise ModelError(f"model {model.name!r}: a declared linearization takes plain coordinates as states, but "
+                         f"joints {[g.joint for g in model.groups]} have quaternion (or cos, sin) coordinates; "
+                         "linearize such a model in the tangent space at run time instead")
     _check_nominal(model, lin)
     sym = Symbols.of(model)
     n, m = len(model.q), model.n_constraints

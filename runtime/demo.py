@@ -18,6 +18,10 @@ def summary(model: GeneratedModel) -> None:
     section(f"{model.name}: {man['doc']}")
     print(f"coordinates q = {man['coordinates']}, independent speeds {man['independent_speeds']}, "
           f"constraints {man['constraints']}")
+    if man.get("configuration"):
+        print(f"speeds v = {man['speeds']}")
+        for g in man["configuration"]:
+            print(f"  joint {g['joint']}: {g['kind']} (q[{g['q'][0]}:{g['q'][-1] + 1}], v[{g['v'][0]}:{g['v'][-1] + 1}])")
     print("inputs: " + "; ".join(f"{k} {v}" for k, v in man["inputs"].items()))
     print(f"backend: {model.backend}; CasADi {man['versions']['casadi']}, SymPy {man['versions']['sympy']}")
     print("methods run: " + ", ".join(man["methods"]))

@@ -225,7 +225,8 @@ def to_do_mpc_model(model: GeneratedModel | str, function: str = "forward_dynami
                          "with every parameter fixed; give a continuous model to do-mpc otherwise")
     dm = dmpc.model.Model("continuous" if Ts is None else "discrete", "SX")
     mode = dyn.get(function) or lin[function]
-    states = ([*md.manifest["coordinates"], *[f"{c}_d" for c in md.manifest["coordinates"]]]
+    coords = md.manifest["coordinates"]
+    states = ([*coords, *md.manifest.get("speeds", [f"{c}_d" for c in coords])]
               if function in dyn else list(md.manifest["linearization"][mode]["states"]))
     x = _declare(dm, "_x", states)
     u = _declare(dm, "_u", md.manifest["inputs"][mode])
@@ -243,9 +244,11 @@ def _rhs(md: GeneratedModel, function: str, nonlinear: bool, x: ca.SX, u: ca.SX,
          p: ParamsLike, Ts: float | None) -> ca.SX:
     """Right-hand side (or next state) as CasADi expressions of the generated functions."""
     f = md.function(function).sx
-    if nonlinear:
-        n = x.numel() // 2
-        return ca.vertcat(x[n:], f(x[:n], x[n:], u, pv))
+    if nonlinear:  # x = [q; v]: the coordinates' rates through the kinematic map (quaternions: q' = q v / 2)
+        n = len(md.manifest["coordinates"])
+        q, v = x[:n], x[n:]
+        rates = md.function("configuration_rates").sx(q, v) if md.manifest.get("configuration") else v
+        return ca.vertcat(rates, f(q, v, u, pv))
     if Ts is None:
         F, G = f(pv)
         return ca.mtimes(F, x) + ca.mtimes(G, u)
