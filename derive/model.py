@@ -716,7 +716,7 @@ class Model:
         return [name for g, qi, _ in self.layout()
                 for name in (g.speeds if g is not None else [str(self.q[qi[0]].func)])]
 
-    def speed_index(self, coordinate) -> int:
+    def speed_index(self, coordinate: sp.Expr) -> int:
         """The speed (and tangent-space) index of a plain coordinate (a clear error for a quaternion entry)."""
         for g, qi, vi in self.layout():
             if self.q[qi[0]] == coordinate and g is None:

@@ -123,7 +123,7 @@ class Signals:
             return exprs
         return ca.substitute(exprs, [self.qc], [ca.SX(ca.DM(self.qc_neutral))])
 
-    def function(self, name: str, ins: list, outs: list, *args) -> ca.Function:
+    def function(self, name: str, ins: list, outs: list, *args: Any) -> ca.Function:
         """A derive-time function of the signals (the chart centred at the identity)."""
         return ca.Function(name, ins, self.internal(list(outs)), *args)
 
