@@ -4,7 +4,8 @@
 holds; each margin is >= 0 (> 0 when strict) inside the domain. Margins, in order:
 
 * each bounded end of a parameter's interval: ``p - lo`` or ``hi - p``;
-* each body's mass (> 0), an expression in the parameters;
+* each body's mass (> 0), an expression in the parameters; >= 0 for a body massless at the
+  defaults (a frame between joints, :meth:`derive.model.Model.massless`);
 * each body's central inertia: physical when ``S = tr(I)/2 E - I`` (the second moment of the
   mass distribution, ``int r r^T dm``) is positive semi-definite, which holds exactly when
   ``I`` is positive semi-definite and its principal moments obey the triangle inequality
@@ -74,7 +75,7 @@ def build(md: Model, p: ca.SX) -> tuple[ca.Function, list[Margin], list[str]]:
     converted = conv.matrices([sp.Matrix([b.mass for b in md.bodies])] + [I for _, I in bodies]) if md.bodies else []
     for b, mass in zip(md.bodies, ca.vertsplit(converted[0]) if md.bodies else []):
         values.append(mass)
-        margins.append(Margin("mass", b.name, True, _names(b.mass), "mass"))
+        margins.append(Margin("mass", b.name, not md.massless(b), _names(b.mass), "mass"))
     inertias = converted[1:]
     for (b, I_sym), I in zip(bodies, inertias):
         used = _names(I_sym)

@@ -660,12 +660,41 @@ class Model:
                                  f"domain {domain_text(p.domain)}")
         for b in self.bodies:
             mass = float(sp.sympify(b.mass).xreplace(self.defaults))
-            if not mass > 0:
-                raise ModelError(f"{where}: body {b.name!r} has non-positive mass {mass} at the default parameters")
+            if not mass >= 0:
+                raise ModelError(f"{where}: body {b.name!r} has a negative mass {mass} at the default parameters")
+        self._check_massless()
         self._check_names()
         self._check_partition()
         self._check_symbols()
         self._check_spatial()
+
+    def massless(self, b: Body) -> bool:
+        """Zero mass at the default parameters: a frame between joints (its inertia must vanish too)."""
+        return float(sp.sympify(b.mass).xreplace(self.defaults)) == 0
+
+    def _check_massless(self) -> None:
+        """A massless body is a frame between joints: no inertia of its own, and some body with mass
+        hangs below it, else the coordinates of its joint carry no inertia and M is singular."""
+        where = f"model {self.name!r}"
+        massless = {b.name for b in self.bodies if self.massless(b)}
+        for name in sorted(massless):
+            I = self.inertia_matrix(self.body_named(name))
+            if I is None or any(float(sp.sympify(e).xreplace(self.defaults)) != 0 for e in I):
+                raise ModelError(f"{where}: body {name!r} has no mass but a rotational inertia at the default "
+                                 "parameters; a massless frame has neither")
+        children: dict[str, list[str]] = {}
+        for j in self.joints:
+            children.setdefault(j.parent, []).append(j.child)
+
+        def carries_mass(body: str, seen: frozenset = frozenset()) -> bool:
+            return body not in massless or any(carries_mass(c, seen | {body}) for c in children.get(body, [])
+                                               if c not in seen)
+
+        for name in sorted(massless):
+            if not carries_mass(name):
+                raise ModelError(f"{where}: body {name!r} has no mass and no body with mass hangs from it (a massless "
+                                 "leaf of the kinematic tree): the coordinates that move it carry no inertia, so the "
+                                 "mass matrix would be singular; give it a mass and an inertia, or remove it")
 
     def _check_spatial(self) -> None:
         """Holonomic constraints, inertia dyadics and wheels that can be derived (see ``validate``)."""

@@ -5,7 +5,9 @@ becomes an ordinary :class:`~derive.model.Model`, so a user can add loads, senso
 or a linearization before deriving it:
 
 * **bodies**: every link that a movable joint moves, with the inertias of the links fixed to it
-  (``fixed`` joints) merged in; links fixed to the root are the ground (a fixed base);
+  (``fixed`` joints) merged in; links fixed to the root are the ground (a fixed base); a moving
+  link without ``<inertial>`` (nor any link fixed to it) is a massless frame between joints,
+  refused as a leaf (its joint would carry no inertia);
 * **coordinates and inputs** in Pinocchio's ``buildModelFromUrdf`` order (depth first from the
   root, siblings by joint name): one coordinate per ``revolute`` (angle) or ``prismatic``
   (displacement) joint, named after the joint, and its effort ``tau_<joint>`` (a torque about the
@@ -203,13 +205,13 @@ class _Builder:
             mass += inert.mass
             first += inert.mass * c
             parts.append((inert.mass, c, I))
-        if mass <= 0:
-            raise ModelError(f"{self.file}: link {body!r} moves by joint but has no mass (nor any link fixed to it); "
-                             "massless moving links are not supported by the URDF import yet")
+        F, O = self.frame[body], self.origin[body]
+        if mass <= 0:  # a frame between joints (validation refuses it as a leaf: M would be singular)
+            self.md.body(body, O, F, sp.Integer(0))
+            return
         com = first / mass
         Ic = sum((I + m * (np.dot(c - com, c - com) * np.eye(3) - np.outer(c - com, c - com)) for m, c, I in parts),
                  np.zeros((3, 3)))
-        F, O = self.frame[body], self.origin[body]
         centre = O.locatenew(f"{body}_com", _vector(com, F))
         f = sp.Float
         self.md.body(body, centre, F, f(mass), inertia_dyadic=inertia(

@@ -50,8 +50,8 @@ def test_more_constraints_than_speeds():
         cart(constraints=3).validate()
 
 
-def test_non_positive_mass():
-    with pytest.raises(ModelError, match=r"body 'body' has non-positive mass -1.0"):
+def test_negative_mass():
+    with pytest.raises(ModelError, match=r"body 'body' has a negative mass -1.0"):
         cart(mass=-1.0).validate()
 
 
@@ -74,7 +74,7 @@ def test_failing_model_fails_make_models_and_keeps_generated(tmp_path):
     finally:
         bad.unlink()
     assert res.returncode == 1
-    assert "non-positive mass" in res.stderr and "left unchanged" in res.stderr
+    assert "negative mass" in res.stderr and "left unchanged" in res.stderr
     assert not any(tmp_path.iterdir())
 
 

@@ -47,17 +47,23 @@ def test_revolute_and_prismatic_declared_once_equal_pinocchio():
     assert [(j.name, j.kind) for j in md.joints] == [("turn", "revolute"), ("reach", "prismatic")]
     d = derive(md, samples=20)
     assert not d.skipped and set(d.trees) == {"torque"}  # Newton-Euler gets both joints' reactions
-    f = {e.function.name(): e.function for e in build_functions(d)}
-    model = pinocchio_rp_arm()
+    _equal_pinocchio({e.function.name(): e.function for e in build_functions(d)}, pinocchio_rp_arm(), seed=5)
+
+
+def _equal_pinocchio(f: dict, model, seed: int, states: int = 5) -> None:
+    """Mass matrix (CRBA), forward dynamics (ABA, to the conditioning of M) and inverse dynamics
+    (RNEA) of the generated functions ``f`` against Pinocchio's ``model`` at random states."""
     data = model.createData()
-    rng = np.random.default_rng(5)
-    for _ in range(5):
-        q, v, tau, a = rng.normal(size=(4, 2))
+    rng = np.random.default_rng(seed)
+    for _ in range(states):
+        q, v, tau, a = rng.normal(size=(4, model.nv))
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
         np.testing.assert_allclose(np.asarray(f["mass_matrix"](q, [9.81])), M, atol=1e-14)
-        np.testing.assert_allclose(np.asarray(f["forward_dynamics"](q, v, tau, [9.81])).ravel(),
-                                   pin.aba(model, data, q, v, tau), atol=1e-12)
+        qdd = pin.aba(model, data, q, v, tau)
+        tol = 50 * np.finfo(float).eps * np.linalg.cond(M) * max(1.0, np.linalg.norm(qdd))
+        np.testing.assert_allclose(np.asarray(f["forward_dynamics"](q, v, tau, [9.81])).ravel(), qdd,
+                                   rtol=0, atol=tol)
         np.testing.assert_allclose(np.asarray(f["inverse_dynamics"](q, v, a, [9.81])).ravel(),
                                    pin.rnea(model, data, q, v, a), atol=1e-12)
 
@@ -131,3 +137,62 @@ def test_a_loop_names_one_dependent_coordinate_per_closed_component():
     a, b = O.locatenew("A", 0 * N.x), O.locatenew("B", md.q[0] * N.y)
     with pytest.raises(ModelError, match="loop 'gap' closes 1 position components \\(y\\) but names 2"):
         md.loop("gap", a, "crank", b, "rocker", dependent=md.q[1:])
+
+
+def universal_arm() -> Model:
+    """A universal joint (revolute z, then revolute y of the massless cross between them) carrying an
+    arm, 0.1 m below it a forearm on a revolute x joint, under gravity."""
+    md = Model("universal_arm")
+    g = md.parameter("g", 9.81, "m/s^2", "gravity")
+    yaw, pitch, roll = md.coordinates("yaw pitch roll")
+    N, O = md.inertial_frame("N")
+    md.gravity(-g * N.z)
+    C = md.revolute("yaw", GROUND, "cross", N, O, N.z, yaw)
+    md.body("cross", O, C, 0)  # a frame between the two joints: no mass, no inertia
+    A = md.revolute("pitch", "cross", "arm", C, O, C.y, pitch)
+    md.body("arm", O.locatenew("G_arm", 0.3 * A.x + 0.02 * A.z), A, 2.0,
+            inertia_dyadic=inertia(A, 0.01, 0.05, 0.055, 0.002, 0.001, -0.003))
+    elbow = O.locatenew("elbow", 0.6 * A.x - 0.1 * A.z)
+    F = md.revolute("roll", "arm", "forearm", A, elbow, A.x, roll)
+    md.body("forearm", elbow.locatenew("G_forearm", 0.05 * F.y + 0.2 * F.x), F, 0.7,
+            inertia_dyadic=inertia(F, 0.002, 0.008, 0.009, 0.0005))
+    return md
+
+
+def pinocchio_universal_arm():
+    model = pin.Model()
+    model.gravity.linear = np.array([0, 0, -9.81])
+    j1 = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "yaw")  # the cross: no body appended
+    j2 = model.addJoint(j1, pin.JointModelRY(), pin.SE3.Identity(), "pitch")
+    I2 = np.array([[0.01, 0.002, -0.003], [0.002, 0.05, 0.001], [-0.003, 0.001, 0.055]])
+    model.appendBodyToJoint(j2, pin.Inertia(2.0, np.array([0.3, 0, 0.02]), I2), pin.SE3.Identity())
+    j3 = model.addJoint(j2, pin.JointModelRX(), pin.SE3(np.eye(3), np.array([0.6, 0, -0.1])), "roll")
+    I3 = np.array([[0.002, 0.0005, 0], [0.0005, 0.008, 0], [0, 0, 0.009]])
+    model.appendBodyToJoint(j3, pin.Inertia(0.7, np.array([0.2, 0.05, 0]), I3), pin.SE3.Identity())
+    return model
+
+
+def test_a_universal_joint_with_a_massless_cross_equals_pinocchio():
+    """Two revolute joints with a massless frame between them: M stays positive definite, and the
+    three methods, the tree and Pinocchio's CRBA, ABA and RNEA agree."""
+    md = universal_arm()
+    d = derive(md, samples=20)
+    assert not d.skipped and set(d.trees) == {"torque"}
+    f = {e.function.name(): e.function for e in build_functions(d)}
+    _equal_pinocchio(f, pinocchio_universal_arm(), seed=8, states=6)
+    dom = f["parameter_domain"]([9.81])
+    assert float(dom[0]) == 1  # the cross's mass margin is >= 0, not > 0
+
+
+def test_a_massless_leaf_or_a_massless_body_with_inertia_is_refused():
+    for massless, named in ((["forearm"], "forearm"), (["arm", "forearm"], "arm")):
+        md = universal_arm()
+        for b in md.bodies:
+            if b.name in massless:
+                b.mass, b.inertia = 0, inertia(b.frame, 0, 0, 0)
+        with pytest.raises(ModelError, match=f"body '{named}' has no mass and no body with mass hangs from it"):
+            md.validate()
+    md = universal_arm()
+    md.bodies[0].inertia = inertia(md.bodies[0].frame, 0, 0, 0.01)
+    with pytest.raises(ModelError, match="body 'cross' has no mass but a rotational inertia"):
+        md.validate()

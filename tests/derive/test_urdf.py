@@ -142,12 +142,29 @@ def test_joint_types_not_supported_say_so(tmp_path, kind, message):
         urdf.load(path)
 
 
-def test_a_moving_massless_link_is_refused(tmp_path):
+def test_a_massless_leaf_link_is_refused(tmp_path):
+    """The last link without mass: its joint carries no inertia (M singular), a clear error."""
     path = tmp_path / "massless.urdf"
     path.write_text(TINY.replace('<mass value="0.3"/>', '<mass value="0"/>').replace(
         'ixx="0.001" ixy="0" ixz="0" iyy="0.0008" iyz="0" izz="0.0012"', 'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"'))
-    with pytest.raises(ModelError, match="link 'hand' moves by joint but has no mass"):
-        urdf.load(path)
+    with pytest.raises(ModelError, match="body 'hand' has no mass and no body with mass hangs from it"):
+        urdf.load(path).validate()
+
+
+def test_a_massless_link_between_joints_equals_pinocchio(tmp_path):
+    """A moving link without <inertial> (the carriage between the slide and the wrist) is a frame:
+    Pinocchio gives it a zero inertia, and so do we."""
+    start = TINY.index('<link name="carriage">')
+    end = TINY.index("</link>", start) + len("</link>")
+    text = TINY[:start] + '<link name="carriage"/>' + TINY[end:]
+    path = tmp_path / "frame.urdf"
+    path.write_text(text)
+    md = urdf.load(path)
+    assert float(md.body_named("carriage").mass) == 0
+    d = derive(md, samples=20)
+    assert not d.skipped and not d.tree_skipped
+    write(d, tmp_path / "gen")
+    _against_pinocchio(tmp_path / "gen", "tiny", pin.buildModelFromXML(text), states=8)
 
 
 def test_cli_derives_a_urdf_into_a_folder(tmp_path):
