@@ -127,8 +127,8 @@ def build_functions(d: Derivation) -> list[Emitted]:
         if m:
             route = _smallest(ins, lam_routes)
             add(f"multipliers{suffix}", ins, [("lam", lam_routes[route])],
-                f"Reaction forces of the {'' if md.holonomic_constraints else 'no-slip '}constraints along their "
-                f"directions [N] ({ROUTES[route]}), {what} u.", route)
+                f"Reaction forces of the {_constraint_kinds(md)} along their directions [N] ({ROUTES[route]}), "
+                f"{what} u.", route)
     h = Mdot_qd - G - Q0
     _inverse_dynamics_functions(d, sig, M, h, add)
     if md.partition is not None:
@@ -162,6 +162,13 @@ def build_functions(d: Derivation) -> list[Emitted]:
         outs = list(res) if isinstance(res, (list, tuple)) else [res]
         add(alias, ins, list(zip([f.name_out(i) for i in range(f.n_out())], outs)), f"Alias of {target}.")
     return out
+
+
+def _constraint_kinds(md) -> str:
+    """How the multipliers' doc names the constraints."""
+    if md.holonomic_constraints:
+        return "constraints"
+    return "point contacts and no-slip constraints" if md.contacts else "no-slip constraints"
 
 
 def _smallest(ins: list, routes: dict) -> str:
@@ -345,6 +352,9 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         "constraints": [c.name for c in md.constraints] + [h.name for h in md.holonomic_constraints],
         **({"partition": {"q1": [str(c.func) for c in md.partition.q1], "q2": [str(c.func) for c in md.partition.q2]}}
            if md.partition is not None else {}),
+        **({"contacts": {c: {"body": next(k.body for k in md.constraints if k.name == names[0]),
+                             "multipliers": names} for c, names in md.contacts.items()}}
+           if md.contacts else {}),
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}
            if md.holonomic_constraints else {}),
         "parameters": [domains.parameter_entry(p) for p in md.parameters],

@@ -11,7 +11,10 @@ one uniform gravity field (:meth:`Model.gravity`), holonomic constraints as posi
 equations with named dependent coordinates (:meth:`Model.holonomic`), revolute joints with
 an axis, and thin wheels that roll without slip (:meth:`Model.rolling_disc`). No-slip rows
 always use the velocity of the body's *material* point (``v_G + omega x r``); a model that
-means a geometric point says so (``no_slip(..., geometric=True)``).
+means a geometric point says so (``no_slip(..., geometric=True)``). A point contact
+(:meth:`Model.contact`) is such rows along the axes the point can move along. A body of zero
+mass and inertia is a frame between joints (a universal joint's cross), allowed when a body
+with mass hangs from it.
 """
 
 from __future__ import annotations
@@ -265,6 +268,7 @@ class Model:
         self.bodies: list[Body] = []
         self.joints: list[Joint] = []
         self.constraints: list[NoSlip] = []
+        self.contacts: dict[str, list[str]] = {}  # point contact -> its constraints (multipliers), in order
         self.holonomic_constraints: list[Holonomic] = []
         self.supports: list[Support] = []
         self.discs: list[RollingDisc] = []
@@ -439,6 +443,47 @@ class Model:
         (a point that is not a material point of the body, e.g. a moving contact point).
         """
         self.constraints.append(NoSlip(name, point, direction, body, geometric))
+
+    def contact(self, name: str, point: Point, body: str, directions: list[Vector] | None = None) -> list[str]:
+        """A point contact: the material point of ``body`` at ``point`` is held by the ground.
+
+        One velocity row per direction (:meth:`no_slip` on the material point), named
+        ``<name>_x``, ``<name>_y``, ``<name>_z`` for the inertial axes (``<name>_1``, ... for other
+        directions); their multipliers are the ground's reaction force on ``body`` along them [N].
+        By default the inertial axes along which the point can move: three in 3-D, the two in
+        the plane of a planar model. Declare the independent speeds the contacts leave.
+
+        The rows hold the point's velocity, not its position: the contact holds wherever the
+        point is (touch-down fixes it, not a parameter), any configuration is admissible, no
+        coordinate has to be named dependent, and the rows are linear in the speeds only, so
+        they stay valid when coordinates and speeds differ (quaternions). Position drift in a
+        long simulation is the integrator's to correct.
+
+        Returns
+        -------
+        list of str
+            The constraint (multiplier) names, in order.
+        """
+        if name in self.contacts:
+            raise ModelError(f"model {self.name!r}: contact {name!r} declared twice")
+        if body not in {b.name for b in self.bodies}:
+            raise ModelError(f"model {self.name!r}: contact {name!r} refers to body {body!r}; declare the body first "
+                             f"(bodies: {', '.join(b.name for b in self.bodies)})")
+        N = self.inertial
+        axes = {"x": N.x, "y": N.y, "z": N.z}
+        if directions is None:
+            speed = point.pos_from(self.origin).dt(N)
+            directions = [e for e in axes.values() if not _vanishes(speed.dot(e))]
+            if not directions:
+                raise ModelError(f"model {self.name!r}: contact {name!r}: point {point.name} cannot move, so there "
+                                 "is nothing to hold")
+        names = []
+        for k, d in enumerate(directions, start=1):
+            axis = next((a for a, e in axes.items() if d == e), str(k))
+            names.append(f"{name}_{axis}")
+            self.no_slip(names[-1], point, d, body)
+        self.contacts[name] = names
+        return names
 
     def gravity(self, acceleration: Vector) -> None:
         """The uniform gravity field (acceleration vector, e.g. ``g * N.z`` with z down); once per model."""
