@@ -23,9 +23,11 @@ LEGS = ("fl", "fr", "hl", "hr")  # front left, front right, hind left, hind righ
 HIP_SIDE = {"fl": 1, "fr": 1, "hl": -1, "hr": -1}  # hip at +a or -a along the trunk
 
 
-def build() -> Model:
-    """The quadruped's description (parameters with defaults of a 20 kg robot)."""
-    md = Model("quadruped", "planar quadruped on four point contacts (floating base x, z, pitch)")
+def build(contacts: bool = True) -> Model:
+    """The quadruped's description (parameters with defaults of a 20 kg robot); without
+    ``contacts`` it flies (named ``quadruped_free``)."""
+    md = Model("quadruped" if contacts else "quadruped_free",
+               f"planar quadruped {'on four point contacts' if contacts else 'in flight'} (floating base x, z, pitch)")
     g = md.parameter("g", 9.81, "m/s^2", "gravity (along -N.z)", domain="positive")
     mb = md.parameter("m_trunk", 12.0, "kg", "trunk mass", domain="positive")
     a = md.parameter("a", 0.3, "m", "hip offset from the trunk's mass centre along its x", domain="positive")
@@ -62,8 +64,10 @@ def build() -> Model:
         SH = md.revolute(f"knee_{leg}", f"thigh_{leg}", f"shank_{leg}", TH, K, TH.y, knee)
         feet[leg] = rod(f"shank_{leg}", SH, K, m2, l2)
         centres += [(m1, md.body_named(f"thigh_{leg}").masscenter), (m2, md.body_named(f"shank_{leg}").masscenter)]
-        md.contact(f"foot_{leg}", feet[leg], f"shank_{leg}")
-    md.independent_speeds = [x.diff(T), z.diff(T), pitch.diff(T)]
+        if contacts:
+            md.contact(f"foot_{leg}", feet[leg], f"shank_{leg}")
+    if contacts:
+        md.independent_speeds = [x.diff(T), z.diff(T), pitch.diff(T)]
     total = sum(m for m, _ in centres)
     for k, e in (("x", N.x), ("z", N.z)):
         md.output(f"com_{k}", sum(m * pt.pos_from(O).dot(e) for m, pt in centres) / total, group="com")
