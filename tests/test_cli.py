@@ -25,7 +25,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("args", [["-m", "runtime", "--help"], ["-m", "runtime", "demo", "--help"],
                                   ["-m", "runtime", "report", "--help"], ["-m", "runtime", "info", "--help"],
                                   ["-m", "runtime", "bench", "mpc", "--help"], ["-m", "derive", "--help"],
-                                  ["bench/calls.py", "--help"]])
+                                  ["bench/calls.py", "--help"], ["bench/robots.py", "--help"]])
 def test_help(args):
     res = run(*args)
     assert res.returncode == 0 and "usage" in res.stdout.lower(), res.stderr

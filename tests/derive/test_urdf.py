@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import subprocess
 import sys
@@ -18,18 +17,10 @@ from derive import urdf  # noqa: E402
 from derive.emit import write  # noqa: E402
 from derive.model import ModelError  # noqa: E402
 from derive.pipeline import derive  # noqa: E402
+from tests.models.example_robots import robot_file  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 EPS = np.finfo(float).eps
-
-
-def robot_file(relative: str) -> Path:
-    """A URDF of the example-robot-data package (installed as a test dependency)."""
-    dist = importlib.metadata.distribution("example-robot-data")
-    for f in dist.files or []:
-        if str(f).endswith(relative):
-            return Path(str(dist.locate_file(f)))
-    raise FileNotFoundError(f"example-robot-data has no {relative}")
 
 
 ROBOTS = {"ur5": "ur_description/urdf/ur5_robot.urdf", "panda": "panda_description/urdf/panda.urdf"}
