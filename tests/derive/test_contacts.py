@@ -173,3 +173,67 @@ def test_a_spatial_contact_is_derived_by_all_methods_and_the_tree():
     # Newton for the whole top: the ground's force = m (aG - g); aG from the mass centre's
     # acceleration, which at rest is J_G qdd (the base coordinates are the mass centre's position)
     np.testing.assert_allclose(lam, 2.0 * (qdd[:3] - [0, 0, -9.81]), rtol=1e-12, atol=1e-12)
+
+
+def pinocchio_quadruped(pv: dict):
+    """The quadruped in Pinocchio from its parameter values: slides x and z and the pitch joint
+    (no bodies on the slides: massless), the legs, and a frame at each foot."""
+    pin = pytest.importorskip("pinocchio")
+    model = pin.Model()
+    model.gravity.linear = np.array([0.0, 0.0, -pv["g"]])
+    mb, a, w, r = pv["m_trunk"], pv["a"], pv["w"], pv["r"]
+    jx = model.addJoint(0, pin.JointModelPX(), pin.SE3.Identity(), "x")
+    jz = model.addJoint(jx, pin.JointModelPZ(), pin.SE3.Identity(), "z")
+    jp = model.addJoint(jz, pin.JointModelRY(), pin.SE3.Identity(), "pitch")
+    trunk = np.diag([mb * 2 * w**2 / 12, mb * (4 * a**2 + w**2) / 12, mb * (4 * a**2 + w**2) / 12])
+    model.appendBodyToJoint(jp, pin.Inertia(mb, np.zeros(3), trunk), pin.SE3.Identity())
+
+    def rod(jid, mass, length):
+        across = mass * (3 * r**2 + length**2) / 12
+        I = np.diag([across, across, mass * r**2 / 2])
+        model.appendBodyToJoint(jid, pin.Inertia(mass, np.array([0, 0, -length / 2]), I), pin.SE3.Identity())
+
+    feet = []
+    for leg in quadruped.LEGS:
+        hip = model.addJoint(jp, pin.JointModelRY(), pin.SE3(np.eye(3), np.array([quadruped.HIP_SIDE[leg] * a, 0, 0])),
+                             f"hip_{leg}")
+        rod(hip, pv["m1"], pv["l1"])
+        knee = model.addJoint(hip, pin.JointModelRY(), pin.SE3(np.eye(3), np.array([0, 0, -pv["l1"]])), f"knee_{leg}")
+        rod(knee, pv["m2"], pv["l2"])
+        feet.append(model.addFrame(pin.Frame(f"foot_{leg}", knee, pin.SE3(np.eye(3), np.array([0, 0, -pv["l2"]])),
+                                             pin.FrameType.OP_FRAME)))
+    return model, feet
+
+
+def test_the_contacts_equal_pinocchios_constrained_dynamics(quad):
+    """Accelerations and contact forces at random states on the contact manifold, and at the
+    standing one, against pin.forwardDynamics with the feet's x and z Jacobian rows (world
+    axes) and their drift (the feet's classical accelerations at qdd = 0)."""
+    pin = pytest.importorskip("pinocchio")
+    d, f, p = quad
+    pv = dict(zip([prm.name for prm in d.model.parameters], p))
+    model, feet = pinocchio_quadruped(pv)
+    data = model.createData()
+    world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    rng = np.random.default_rng(4)
+    stand = np.array(quadruped.standing())
+    for k in range(6):
+        q = stand if k == 0 else stand + rng.normal(scale=0.3, size=stand.size)
+        A = _call(f["constraint_matrix"], q, p)
+        qd = np.zeros(q.size) if k == 0 else scipy.linalg.null_space(A) @ rng.normal(size=3)
+        u = hold(f, q, p)[0] if k == 0 else rng.normal(scale=5.0, size=8)
+        D = _call(f["input_matrix"], q, p)
+        pin.computeJointJacobians(model, data, q)
+        pin.forwardKinematics(model, data, q, qd, np.zeros(q.size))
+        pin.updateFramePlacements(model, data)
+        J = np.vstack([pin.getFrameJacobian(model, data, fid, world)[[0, 2]] for fid in feet])
+        drift = np.concatenate([pin.getFrameClassicalAcceleration(model, data, fid, world).linear[[0, 2]]
+                                for fid in feet])
+        np.testing.assert_allclose(A, J, rtol=0, atol=1e-14)
+        qdd = pin.forwardDynamics(model, data, q, qd, D @ u, J, drift)
+        lam = data.lambda_c.copy()
+        M = _call(f["mass_matrix"], q, p)
+        tol = 100 * EPS * np.linalg.cond(M) * max(1.0, np.linalg.norm(qdd))
+        np.testing.assert_allclose(_call(f["forward_dynamics"], q, qd, u, p).ravel(), qdd, rtol=0, atol=tol)
+        np.testing.assert_allclose(_call(f["multipliers"], q, qd, u, p).ravel(), lam, rtol=0,
+                                   atol=100 * EPS * np.linalg.cond(M) * np.linalg.norm(lam))
