@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.linalg import block_diag
+from scipy.spatial.transform import Rotation
 
 pytest.importorskip("mujoco")
 
@@ -106,3 +108,30 @@ def test_the_mjcf_switches_off_what_is_not_rigid_body_dynamics():
         mjcf([Body("cross", None, (0.0, 0.0, 0.0), 0.0, joints=(Joint("a", "hinge"),))])
     with pytest.raises(ValueError, match="a free joint is the only joint of a child of the world"):
         mjcf([Body("b", None, (0.0, 0.0, 0.0), 1.0, joints=(Joint("f", "free"), Joint("h", "hinge")))])
+
+
+def test_free_and_ball_joints_follow_the_documented_conventions():
+    """Evidence for the module docstring: with a free joint M = diag(m 1, I_c) at any orientation
+    when the origin is the mass centre (linear velocity in the world, angular in the body: a
+    world-frame angular velocity would give R I_c R^T), and qpos[3:] is the quaternion w x y z
+    (the body's x axis after a quarter turn about z is the world's y); a ball joint's M is the
+    body-frame inertia about the joint."""
+    Ic = np.array([[0.3, 0.02, -0.01], [0.02, 0.5, 0.03], [-0.01, 0.03, 0.4]])
+    free = Tree([Body("b", None, (0.0, 0.0, 0.0), 2.0, inertia=Ic, joints=(Joint("f", "free"),))])
+    assert (free.nq, free.nv) == (7, 6)
+    wxyz = Rotation.from_rotvec([0.4, -0.7, 1.1]).as_quat(scalar_first=True)
+    M = free.mass_matrix(np.r_[0.1, 0.2, 0.3, wxyz])
+    np.testing.assert_allclose(M, block_diag(2.0 * np.eye(3), Ic), atol=1e-14)
+    quarter = np.r_[0.0, 0.0, 0.0, np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]
+    free.mass_matrix(quarter)
+    np.testing.assert_allclose(free.data.xmat[1].reshape(3, 3)[:, 0], [0.0, 1.0, 0.0], atol=1e-15)
+    c = np.array([0.1, -0.05, 0.2])
+    ball = Tree([Body("b", None, (0.0, 0.0, 0.0), 2.0, tuple(c), Ic, (Joint("s", "ball"),))])
+    assert (ball.nq, ball.nv) == (4, 3)
+    cx = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+    np.testing.assert_allclose(ball.mass_matrix(wxyz), Ic - 2.0 * cx @ cx, atol=1e-14)
+    # off the mass centre: v_G = v + R (w x c), so the coupling block is -m R c~ (R: body to world)
+    offset = Tree([Body("b", None, (0.0, 0.0, 0.0), 2.0, tuple(c), Ic, (Joint("f", "free"),))])
+    M = offset.mass_matrix(np.r_[0.1, 0.2, 0.3, wxyz])
+    R = Rotation.from_quat(wxyz, scalar_first=True).as_matrix()
+    np.testing.assert_allclose(M[:3, 3:], -2.0 * R @ cx, atol=1e-14)
