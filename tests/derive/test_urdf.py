@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import subprocess
 import sys
@@ -18,18 +17,10 @@ from derive import urdf  # noqa: E402
 from derive.emit import write  # noqa: E402
 from derive.model import ModelError  # noqa: E402
 from derive.pipeline import derive  # noqa: E402
+from tests.models.example_robots import robot_file  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 EPS = np.finfo(float).eps
-
-
-def robot_file(relative: str) -> Path:
-    """A URDF of the example-robot-data package (installed as a test dependency)."""
-    dist = importlib.metadata.distribution("example-robot-data")
-    for f in dist.files or []:
-        if str(f).endswith(relative):
-            return Path(str(dist.locate_file(f)))
-    raise FileNotFoundError(f"example-robot-data has no {relative}")
 
 
 ROBOTS = {"ur5": "ur_description/urdf/ur5_robot.urdf", "panda": "panda_description/urdf/panda.urdf"}
@@ -141,12 +132,29 @@ def test_joint_types_not_supported_say_so(tmp_path, kind, message):
         urdf.load(path)
 
 
-def test_a_moving_massless_link_is_refused(tmp_path):
+def test_a_massless_leaf_link_is_refused(tmp_path):
+    """The last link without mass: its joint carries no inertia (M singular), a clear error."""
     path = tmp_path / "massless.urdf"
     path.write_text(TINY.replace('<mass value="0.3"/>', '<mass value="0"/>').replace(
         'ixx="0.001" ixy="0" ixz="0" iyy="0.0008" iyz="0" izz="0.0012"', 'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"'))
-    with pytest.raises(ModelError, match="link 'hand' moves by joint but has no mass"):
-        urdf.load(path)
+    with pytest.raises(ModelError, match="body 'hand' has no mass and no body with mass hangs from it"):
+        urdf.load(path).validate()
+
+
+def test_a_massless_link_between_joints_equals_pinocchio(tmp_path):
+    """A moving link without <inertial> (the carriage between the slide and the wrist) is a frame:
+    Pinocchio gives it a zero inertia, and so do we."""
+    start = TINY.index('<link name="carriage">')
+    end = TINY.index("</link>", start) + len("</link>")
+    text = TINY[:start] + '<link name="carriage"/>' + TINY[end:]
+    path = tmp_path / "frame.urdf"
+    path.write_text(text)
+    md = urdf.load(path)
+    assert float(md.body_named("carriage").mass) == 0
+    d = derive(md, samples=20)
+    assert not d.skipped and not d.tree_skipped
+    write(d, tmp_path / "gen")
+    _against_pinocchio(tmp_path / "gen", "tiny", pin.buildModelFromXML(text), states=8)
 
 
 def test_cli_derives_a_urdf_into_a_folder(tmp_path):
