@@ -77,22 +77,38 @@ def crosscheck(model: Model, equations: dict[tuple[str, str], Equations], signal
         u_values = [rng.normal(scale=5.0, size=ninp) for _ in states]
         sol = {meth: solve_numeric(model, e, states, u_values, signals) for meth, e in eqs.items()}
         n, m = model_dims(model)
+        allow = {meth: _allowances(model, e, states, u_values, signals, tol) for meth, e in eqs.items()}
         for a, b in combinations(sorted(eqs), 2):
-            res = max(_rel(x[:n], y[:n]) for x, y in zip(sol[a], sol[b]))
+            both = np.maximum(allow[a], allow[b])
+            res = max(_rel(x[:n], y[:n]) / al for x, y, al in zip(sol[a], sol[b], both))
             results.append(PairResult(mode, f"{a}~{b}", "qdd", res))
             if m and "kane" not in (a, b):
-                res = max(_rel(x[n:n + m], y[n:n + m]) for x, y in zip(sol[a], sol[b]))
+                res = max(_rel(x[n:n + m], y[n:n + m]) / al for x, y, al in zip(sol[a], sol[b], both))
                 results.append(PairResult(mode, f"{a}~{b}", "lambda", res))
         if m and "kane" in eqs and "lagrange" in eqs:
             results += _reduced_check(model, eqs["lagrange"], eqs["kane"], states, u_values, mode, signals, cfun)
         power = _power_function(mode, eqs, signals)
         for meth in eqs:
             results.append(PairResult(mode, f"{meth}~constraint", "A qdd + Adot qd",
-                                      _constraint_residual(model, states, sol[meth], cfun)))
+                                      _constraint_residual(model, states, sol[meth], cfun, allow[meth])))
             results.append(PairResult(mode, f"{meth}~energy", "power balance dT/dt = P",
-                                      _power_residual(model, power, states, u_values, sol[meth])))
+                                      _power_residual(model, power, states, u_values, sol[meth], allow[meth])))
     _raise_above(model, results, tol)
     return results
+
+
+def _allowances(model: Model, eqs: Equations, states: list[dict], u_values: list, signals: Signals,
+                tol: float) -> list:
+    """Per sample, ``max(1, N eps kappa / tol)`` of a method's system matrix (size N, condition number
+    kappa): a stable solution is accurate to about ``N eps kappa``, so that method's residuals are
+    divided by it (a pair's by the larger of the two) and an ill-conditioned system (Newton-Euler's
+    reactions of a robot standing on its feet) does not fail a right model."""
+    f = system_function(eqs, signals)
+    out = []
+    for s, u in zip(states, u_values):
+        K, _ = f(s["q"], s["qd"], u, [s["p"][p] for p in model.param_symbols])
+        out.append(max(1.0, K.shape[0] * EPS * np.linalg.cond(K) / tol))
+    return out
 
 
 def model_dims(model: Model) -> tuple[int, int]:
@@ -107,21 +123,22 @@ def _constraint_functions(signals: Signals):
     return lambda q, qd, p: [v.full() for v in f(q, qd, p)]
 
 
-def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], f) -> float:
-    """|A qdd + Adot qd| relative to |Adot qd|: each method must satisfy the constraints."""
+def _constraint_residual(model: Model, states: list[dict], sol: list[np.ndarray], f, allow: list) -> float:
+    """|A qdd + Adot qd| relative to |Adot qd| (over the sample's allowance): each method must satisfy
+    the constraints."""
     if f is None:
         return 0.0
     worst = 0.0
-    for s, z in zip(states, sol):
+    for s, z, al in zip(states, sol, allow):
         Am, b = (np.asarray(v, dtype=float) for v in f(s["q"], s["qd"], [s["p"][p] for p in model.param_symbols]))
-        worst = max(worst, _rel(Am @ z[:model.nv], -b.ravel()))
+        worst = max(worst, _rel(Am @ z[:model.nv], -b.ravel()) / al)
     return worst
 
 
 def _power_function(mode: str, eqs: dict[str, Equations], sig: Signals):
-    """``(q, qd, qdd, u, p) -> (dT/dq, dT/dqd, P)``: kinetic energy gradients and the loads' power.
+    """``(q, qd, qdd, u, p) -> (dT/dq, dT/dqd, Q)``: kinetic energy gradients and the loads' generalized forces.
 
-    ``T`` of the kinematics and ``P = qd . Q`` with the loads' and gravity's generalized forces
+    ``T`` of the kinematics and the power ``P = qd . Q`` with the loads' and gravity's generalized forces
     (a load may depend on the accelerations, e.g. a motor's rotor inertia: ``(M - M_eff) qdd``),
     shared by the methods, so the balance tests each method's inertial side against ``T``.
     """
@@ -129,19 +146,23 @@ def _power_function(mode: str, eqs: dict[str, Equations], sig: Signals):
     u = sig.u[mode]
     Q = sx["Q0"] + sx["D"] @ u + (sx["M"] - sx["M_eff"]) @ sig.qdd
     f = sig.function("power", [sig.q, sig.qd, sig.qdd, u, sig.p],
-                    [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), ca.dot(sig.qd, Q)])
+                    [ca.gradient(sx["T"], sig.q), ca.gradient(sx["T"], sig.qd), Q])
     return lambda *args: [v.full() for v in f(*args)]
 
 
-def _power_residual(model: Model, f, states: list[dict], u_values: list, sol: list[np.ndarray]) -> float:
-    """|dT/dq qd + dT/dqd qdd - P| relative to the largest of the three terms (at least 1)."""
+def _power_residual(model: Model, f, states: list[dict], u_values: list, sol: list[np.ndarray],
+                    allow: list) -> float:
+    """|dT/dq qd + dT/dqd qdd - qd Q| over the sample's allowance, relative to its conditioning
+    ``|dT/dq| |qd| + |dT/dqd| |qdd| + |qd| |Q|`` (at least 1): vectors accurate to a relative
+    error e give dot products accurate to e times those norms, however the terms cancel."""
     n, worst = model.nv, 0.0
-    for s, u, z in zip(states, u_values, sol):
-        gq, gqd, P = f(s["q"], s["qd"], z[:n], u, [s["p"][p] for p in model.param_symbols])
-        a = float(np.asarray(gq, dtype=float).ravel() @ np.asarray(s["qd"], dtype=float).ravel())
-        b = float(np.asarray(gqd, dtype=float).ravel() @ z[:n])
-        P = float(np.asarray(P, dtype=float).ravel()[0])
-        worst = max(worst, abs(a + b - P) / max(abs(a), abs(b), abs(P), 1.0))
+    for s, u, z, al in zip(states, u_values, sol, allow):
+        gq, gqd, Q = (np.asarray(v, dtype=float).ravel()
+                      for v in f(s["q"], s["qd"], z[:n], u, [s["p"][p] for p in model.param_symbols]))
+        qd, qdd = np.asarray(s["qd"], dtype=float).ravel(), z[:n]
+        scale = (np.linalg.norm(gq) * np.linalg.norm(qd) + np.linalg.norm(gqd) * np.linalg.norm(qdd)
+                 + np.linalg.norm(qd) * np.linalg.norm(Q))
+        worst = max(worst, abs(gq @ qd + gqd @ qdd - qd @ Q) / max(scale, 1.0) / al)
     return worst
 
 

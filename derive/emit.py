@@ -391,7 +391,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         "doc": md.doc,
         "coordinates": [str(c.func) for c in md.q],
         "speeds": md.speed_names,
-        "independent_speeds": [str(v.args[0].func) + "_d" for v in md.independent_speeds],
+        "independent_speeds": [md.speed_name(v) for v in md.independent_speeds],
         "configuration": [{"joint": g.joint, "kind": g.kind, "q": qi, "v": vi} for g, qi, vi in md.layout()
                           if g is not None],
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())

@@ -311,6 +311,7 @@ class Model:
         self.partition: Partition | None = None
         self.voltage_limit: sp.Symbol | None = None
         self.crosscheck_parameters: list[dict] = []
+        self.links: dict[str, tuple] = {}  # URDF import: link -> (its frame, its origin, the body that carries it)
         self.groups: list[CoordinateGroup] = []  # coordinates that are not integrals of speeds (quaternions)
         self.joint_info: dict[str, dict] = {}  # joint -> type, limits, effort and velocity bounds (URDF)
         self.source_file: Path | None = None  # the file the description was read from, when not derive/models/
@@ -800,19 +801,20 @@ class Model:
         v = self.velocity(c.point) if c.geometric else self.material_velocity(c.point, c.body)
         return c.direction.dot(v)
 
-    @property
-    def dependent_speeds(self) -> list:
-        ind = set(self.independent_speeds)
-        return [v for v in self.qd if v not in ind]
+    def speed_name(self, speed: Any) -> str:
+        """The name of an independent speed: a coordinate's rate (``<coordinate>_d``) or a speed's name
+        (a joint's body-frame speeds, e.g. ``root_joint_vx``, have no rate symbol)."""
+        return speed if isinstance(speed, str) else f"{speed.args[0].func}_d"
 
     def speed_indices(self) -> tuple[list[int], list[int]]:
-        """Indices in ``qd`` of the independent and of the dependent speeds.
+        """Indices in the speeds of the independent and of the dependent ones.
 
         Without constraints every speed is independent.
         """
         n = self.nv
-        ind = [self.speed_index(self.q[self.qd.index(v)]) for v in self.independent_speeds] \
-            if self.n_constraints else list(range(n))
+        names = self.speed_names
+        ind = [names.index(self.speed_name(v)) for v in self.independent_speeds] if self.n_constraints \
+            else list(range(n))
         return ind, [i for i in range(n) if i not in ind]
 
     @property
@@ -984,9 +986,11 @@ class Model:
                 + [("rolling disc", dk.body) for dk in self.discs]:
             if body not in bodies:
                 raise ModelError(f"{where}: a {what} refers to body {body!r}; bodies: {', '.join(sorted(bodies))}")
-        bad = [v for v in self.independent_speeds if v not in self.qd]
+        speeds = self.speed_names
+        bad = [v for v in self.independent_speeds if (v not in speeds if isinstance(v, str) else v not in self.qd)]
         if bad:
-            raise ModelError(f"{where}: independent speeds {bad} are not rates of the coordinates {coords}")
+            raise ModelError(f"{where}: independent speeds {bad} are neither rates of the coordinates {coords} nor "
+                             f"speeds {speeds}")
 
     def _check_partition(self) -> None:
         if self.partition is None:

@@ -16,7 +16,9 @@ or a linearization before deriving it:
   Newton-Euler gets the joints' reactions (revolute: force and the moment normal to the axis;
   prismatic: the force normal to the axis and the whole moment);
 * **gravity** ``g`` (a parameter, 9.81 m/s^2) along -z of the root frame;
-* limits, efforts and velocity bounds go to the manifest (``joints``).
+* limits, efforts and velocity bounds go to the manifest (``joints``);
+* ``model.links`` gives each link's frame, origin point and carrying body, to place contacts,
+  loads and sensors on it (e.g. ``md.contact("FL", *md.links["FL_FOOT"][1:])``).
 
 Geometry and inertias are numbers (baked in, as in Pinocchio's model). Direction-cosine entries
 within 1e-12 of 0 or +-1 are snapped (``rpy`` of +-pi/2 prints cos as 6e-17), so the graphs keep
@@ -131,6 +133,7 @@ class _Builder:
         for body in [c for c in self.merged]:
             self._body(body)
         self.md.joint_info = {j.name: _limits(j) for j in self.movable}
+        self.md.links = {lk: (self.frame[lk], self.origin[lk], self.carrier[lk]) for lk in self.frame}
 
     @property
     def model(self) -> Model:

@@ -63,9 +63,10 @@ def test_power_balance_catches_a_wrong_method_alone(leonard_derivation):
     u = [np.random.default_rng(4).normal(scale=3, size=len(good.inputs)) for _ in states]
     f = _power_function("torque", {"lagrange": d.lagrange("torque")}, sig)
     ok, wrong = (solve_numeric(md, e, states, u, sig) for e in (good, bad))
-    assert _power_residual(md, f, states, u, ok) < 1e-12
-    assert _power_residual(md, f, states, u, wrong) > 1e-3
-    assert _constraint_residual(md, states, wrong, _constraint_functions(sig)) < 1e-12
+    one = [1.0] * len(states)  # no allowance for conditioning
+    assert _power_residual(md, f, states, u, ok, one) < 1e-12
+    assert _power_residual(md, f, states, u, wrong, one) > 1e-3
+    assert _constraint_residual(md, states, wrong, _constraint_functions(sig), one) < 1e-12
 
 
 def test_accelerations_and_constraint_force_equal_eqs_12_13_14(leonard_derivation):
