@@ -1,6 +1,6 @@
 """The robots people already have: example-robot-data's URDFs through the compiler, beside Pinocchio.
 
-    python bench/robots.py [--robots ur5 panda solo12 talos_legs] [--samples 1000] [--states 20]
+    python bench/robots.py [--robots ur5 panda solo12 talos_reduced] [--samples 1000] [--states 20]
                            [--timeout 600]
 
 Per robot, in one run:
@@ -15,10 +15,9 @@ Per robot, in one run:
   call from Python on one state (timeit, best of 5);
 - the targets: derive <= 60 s, batch per sample (library) <= ``pin.aba`` per call.
 
-Floating-base robots (solo12; Talos reduced to its legs, as example-robot-data's
-``load("talos_legs")``: ``talos_reduced.urdf`` on a free flyer with every joint but the twelve
-of the legs locked at zero, which is cheapest done here by turning those joints ``fixed`` in
-the URDF text) are listed and skipped with the reason until free joints exist.
+Floating-base robots (solo12, and Talos from ``talos_reduced.urdf`` with all its 32 joints) are
+derived with ``--floating`` and compared with ``buildModelFromUrdf(path, JointModelFreeFlyer())``
+(random unit quaternions, the base unactuated).
 Timings only; nothing here asserts.
 """
 
@@ -52,29 +51,29 @@ TARGET_DERIVE_S = 60.0
 
 @dataclass(frozen=True)
 class Robot:
-    """A robot of example-robot-data: its URDF (path inside the package) and why it is skipped, if it is."""
+    """A robot of example-robot-data: its URDF (path inside the package), on a free flyer or not, and
+    why it is skipped, if it is."""
 
     urdf: str
+    floating: bool = False
     skip: str = ""
 
 
-FLOATING = ("floating base: needs free joints (position + quaternion coordinates, nq != nv), which the "
-            "compiler does not derive yet")
 ROBOTS = {
     "ur5": Robot("ur_description/urdf/ur5_robot.urdf"),
     "panda": Robot("panda_description/urdf/panda.urdf"),
-    "solo12": Robot("solo_description/robots/solo12.urdf", FLOATING + "; 12 joints on a free flyer (nv = 18)"),
-    "talos_legs": Robot("talos_data/robots/talos_reduced.urdf", FLOATING + "; talos_reduced.urdf with all but the 12 "
-                        "leg joints fixed (as load('talos_legs')), on a free flyer (nv = 18)"),
+    "solo12": Robot("solo_description/robots/solo12.urdf", floating=True),
+    "talos_reduced": Robot("talos_data/robots/talos_reduced.urdf", floating=True),
 }
 
 
-def derive_robot(name: str, path: Path, out: Path, timeout: float) -> float | str:
+def derive_robot(name: str, path: Path, out: Path, timeout: float, floating: bool = False) -> float | str:
     """Wall seconds of ``python -m derive`` on the URDF (or why it failed)."""
     t0 = time.perf_counter()
     try:
         res = subprocess.run([sys.executable, "-m", "derive", str(path), "--name", name, "--mimic", "independent",
-                              "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+                              "--out", str(out), *(["--floating"] if floating else [])],
+                             cwd=REPO, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return "timeout"
     if res.returncode != 0:
@@ -83,10 +82,21 @@ def derive_robot(name: str, path: Path, out: Path, timeout: float) -> float | st
 
 
 def states(pmodel, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Random positions within the joint limits (clipped to +-3), speeds and torques."""
+    """Random positions within the joint limits (clipped to +-3; unit quaternions), speeds and efforts
+    (none on a free flyer)."""
     lo, hi = np.maximum(pmodel.lowerPositionLimit, -3), np.minimum(pmodel.upperPositionLimit, 3)
     Q = rng.uniform(lo, hi, (count, pmodel.nq))
-    return Q, rng.normal(size=(count, pmodel.nv)), rng.normal(size=(count, pmodel.nv))
+    TAU = rng.normal(size=(count, pmodel.nv))
+    if pmodel.nq != pmodel.nv:  # a free flyer first: normalize its quaternion, leave the base unactuated
+        Q[:, 3:7] = rng.normal(size=(count, 4))
+        Q[:, 3:7] /= np.linalg.norm(Q[:, 3:7], axis=1, keepdims=True)
+        TAU[:, :6] = 0.0
+    return Q, rng.normal(size=(count, pmodel.nv)), TAU
+
+
+def efforts(pmodel, tau: np.ndarray) -> np.ndarray:
+    """Our input: the actuated joints' efforts (a free flyer's six entries dropped)."""
+    return tau[..., 6:] if pmodel.nq != pmodel.nv else tau
 
 
 def errors(ours, pmodel, count: int) -> dict[str, float]:
@@ -100,7 +110,7 @@ def errors(ours, pmodel, count: int) -> dict[str, float]:
         M = np.triu(M) + np.triu(M, 1).T
         e_m = max(e_m, np.linalg.norm(ours.mass_matrix(q) - M) / np.linalg.norm(M))
         qdd = pin.aba(pmodel, data, q, v, tau)
-        rel = np.linalg.norm(ours.forward_dynamics(q, v, tau) - qdd) / max(np.linalg.norm(qdd), 1.0)
+        rel = np.linalg.norm(ours.forward_dynamics(q, v, efforts(pmodel, tau)) - qdd) / max(np.linalg.norm(qdd), 1.0)
         e_fd = max(e_fd, rel / np.linalg.cond(M))
     return {"M": e_m / EPS, "fd/cond": e_fd / EPS}
 
@@ -115,7 +125,8 @@ def timings(folder: Path, name: str, pmodel, samples: int) -> dict[str, float]:
     out = {}
     for backend in ("lib", "casadi"):
         fd = runtime.load(name, root=folder, backend=backend).forward_dynamics
-        out[f"batch ({backend})"] = best(lambda fd=fd: fd.batch(Q, QD, TAU), 1) / samples
+        U = efforts(pmodel, TAU)
+        out[f"batch ({backend})"] = best(lambda fd=fd, U=U: fd.batch(Q, QD, U), 1) / samples
     data = pmodel.createData()
     q, v, tau = Q[0], QD[0], TAU[0]
     out["pin.aba call"] = best(lambda: pin.aba(pmodel, data, q, v, tau), 2000)
@@ -133,11 +144,12 @@ def run(name: str, robot: Robot, out: Path, args) -> dict:
         return {"skipped": robot.skip}
     path = robot_file(robot.urdf)
     print(f"{name}: deriving {path.name} ...", file=sys.stderr, flush=True)
-    r: dict = {"derive": derive_robot(name, path, out, args.timeout)}
+    r: dict = {"derive": derive_robot(name, path, out, args.timeout, robot.floating)}
     if isinstance(r["derive"], str):
         return r
     r["lib"] = compile_all(out / name, args.timeout)
-    pmodel = pin.buildModelFromUrdf(str(path))
+    pmodel = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer()) if robot.floating else \
+        pin.buildModelFromUrdf(str(path))
     r["nv"] = pmodel.nv
     r["errors"] = errors(runtime.load(name, root=out, backend="lib"), pmodel, args.states)
     r["calls"] = timings(out, name, pmodel, args.samples)
