@@ -44,3 +44,16 @@ def dask_cluster():
 
     with DaskExecutor(workers=2, dashboard=False, quiet=True) as ex:
         yield ex
+
+
+@pytest.fixture(scope="session")
+def quadrotor(tmp_path_factory):
+    """The test quadrotor (tests/models/quadrotor.py) derived, emitted into a temporary folder and loaded."""
+    import runtime
+    from derive.emit import write
+    from derive.pipeline import derive
+
+    from .models import quadrotor as description
+
+    root = tmp_path_factory.mktemp("quadrotor")
+    return runtime.load(write(derive(description.build()), root).name, root=root)

@@ -1,0 +1,49 @@
+"""A quadrotor: one rigid body, four rotor thrusts along its z axis, their drag torques, gravity.
+
+Coordinates (minimal, until a free joint with a quaternion replaces them): the mass centre's
+position ``x, y, z`` in the inertial frame N (z up) and the body-fixed z-y-x Euler angles
+``psi`` (yaw), ``theta`` (pitch), ``phi`` (roll) of the body frame B. The rotors sit at ``l``
+from the mass centre on B.x (1), B.y (2), -B.x (3), -B.y (4); rotor ``i`` pushes with ``T_i``
+along B.z and its drag turns the body by ``-s_i k_tau T_i`` about B.z, with spin directions
+``s = (+1, -1, +1, -1)`` (the inputs are the thrusts; a yaw torque is a thrust difference).
+Hover: every thrust ``m g / 4``, the only steady state with level attitude.
+"""
+
+from __future__ import annotations
+
+from derive.model import Linearization, Model, T
+
+SPIN = (1, -1, 1, -1)
+
+
+def build(name: str = "quadrotor") -> Model:
+    """The quadrotor description, linearized about hover at the origin (nominal inputs solved)."""
+    md = Model(name, "quadrotor: rigid body with four rotor thrusts and their drag torques")
+    P = md.parameter
+    m = P("m", 1.2, "kg", "mass", "positive")
+    l = P("l", 0.2, "m", "arm length (mass centre to rotor axis)", "positive")
+    Ixx = P("Ixx", 0.012, "kg m^2", "moment of inertia about B.x", "positive")
+    Iyy = P("Iyy", 0.012, "kg m^2", "moment of inertia about B.y", "positive")
+    Izz = P("Izz", 0.022, "kg m^2", "moment of inertia about B.z", "positive")
+    k_tau = P("k_tau", 0.016, "m", "rotor drag torque per unit thrust", "positive")
+    g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
+
+    x, y, z, psi, theta, phi = md.coordinates("x y z psi theta phi")
+    N, O = md.inertial_frame("N")
+    B = N.orientnew("B", "Body", [psi, theta, phi], "ZYX")
+    G = O.locatenew("G", x * N.x + y * N.y + z * N.z)
+    md.body("body", G, B, m, ixx=Ixx, iyy=Iyy, izz=Izz)
+    md.gravity(-g * N.z)
+    thrusts = md.input("T1 T2 T3 T4")
+    for Ti, arm, s in zip(thrusts, (B.x, B.y, -B.x, -B.y), SPIN):
+        md.force(G.locatenew(f"R{len(md.loads)}", l * arm), Ti * B.z, "body")
+        md.torque(-s * k_tau * Ti * B.z, "body")
+    for name_, expr in (("x", x), ("y", y), ("z", z)):
+        md.output(f"pos_{name_}", expr, "position")
+    qs = [x, y, z, psi, theta, phi]
+    md.linearization = Linearization(
+        states=qs + [q.diff(T) for q in qs],
+        nominal={**{q: 0 for q in qs}, **{q.diff(T): 0 for q in qs}},
+        outputs={"H_pos": ["pos_x", "pos_y", "pos_z"]},
+    )
+    return md
