@@ -69,8 +69,9 @@ from runtime.validation import period as check_period
 if TYPE_CHECKING:  # runtime.parallel is imported where chunks run
     from runtime.parallel import Chunk, Parallel
 
-__all__ = ["ClosedLoopRun", "Run", "Results", "ClosedLoop", "LATENCY_MODELS", "DRIVES", "batch_function",
-           "summarize", "loop_chunk", "LoopChunks", "run_noise"]
+__all__ = ["ClosedLoopRun", "Run", "Results", "CompiledStep", "ClosedLoop", "LATENCY_MODELS", "DRIVES", "batch_function",
+           "summarize", "loop_chunk", "LoopChunks", "run_noise",
+           "noise_draws", "delay_line"]
 
 LATENCY_MODELS = ("stamped", "current_reference", "all_late")
 DRIVES = ("force", "voltage", "voltage_open")
@@ -197,7 +198,51 @@ class Results:
     compile_info: dict = field(default_factory=dict)
 
 
-class ClosedLoop:
+class CompiledStep:
+    """What every compiled closed loop shares: the period as an SX function, built once, and its
+    compiled form; the packed layouts of loop state and run constants.
+
+    Subclasses set ``backend`` ('c' or 'sx'), ``cache``, ``_step = _compiled = None``,
+    ``compile_info = {}`` and implement ``_build_step``: ``(x, ref, noise, cfg) -> (x_next, y)``.
+    """
+
+    backend: str
+    cache: Path | str | None
+    compile_info: dict
+    _step: ca.Function | None
+    _compiled: ca.Function | None
+
+    def _build_step(self) -> ca.Function:
+        raise NotImplementedError
+
+    def step_function(self) -> ca.Function:
+        """``(x, ref, noise, cfg) -> (x_next, y)``: one closed-loop period (SX)."""
+        if self._step is None:
+            self._step = self._build_step()
+        return self._step
+
+    def compiled_step(self) -> ca.Function:
+        """The step as called in the hot loop: compiled C (cached) or the SX function."""
+        if self._compiled is None:
+            step = self.step_function()
+            if self.backend == "c":
+                self._compiled, self.compile_info = compile_c(step, self.cache)
+            else:
+                self._compiled, self.compile_info = step, {"seconds": 0.0, "cached": True, "path": None}
+            self.compile_info["instructions"] = step.n_instructions()
+        return self._compiled
+
+    @staticmethod
+    def _split(v, layout: Mapping[str, int]) -> dict:
+        """``v`` cut into the named consecutive parts of ``layout``."""
+        out, i = {}, 0
+        for name, n in layout.items():
+            out[name] = v[i:i + n]
+            i += n
+        return out
+
+
+class ClosedLoop(CompiledStep):
     """One compiled closed-loop period of a generated model, run over horizons and Monte Carlo runs.
 
     Parameters
@@ -338,21 +383,7 @@ class ClosedLoop:
         """Size of the per-period trace."""
         return 2 * self.k + self.plant.n_u + 2 + self.plant.n_q
 
-    @staticmethod
-    def _split(v, layout: Mapping[str, int]) -> dict:
-        out, i = {}, 0
-        for name, n in layout.items():
-            out[name] = v[i:i + n]
-            i += n
-        return out
-
     # ------------------------------------------------------------------ the step
-    def step_function(self) -> ca.Function:
-        """``(x, ref (3k,), noise (2k,), cfg) -> (x_next, y)``: one closed-loop period (SX)."""
-        if self._step is None:
-            self._step = self._build_step()
-        return self._step
-
     def _build_step(self) -> ca.Function:
         k, pl = self.k, self.plant
         x, ref = ca.SX.sym("x", self.n_x), ca.SX.sym("ref", 3 * k)
@@ -390,13 +421,7 @@ class ClosedLoop:
 
     def _delay(self, buf, sample, latency):
         """The sample ``latency`` periods old (0: this one); the line shifts by one period."""
-        L, nb = self.max_latency, self.n_sample
-        if L == 0:
-            return sample, buf
-        late = sample
-        for j in range(1, L + 1):  # tap j = sample of period k - j, oldest first in buf
-            late = ca.if_else(latency[0] == j, buf[(L - j) * nb:(L - j + 1) * nb], late)
-        return late, ca.vertcat(buf[nb:], sample)
+        return delay_line(buf, sample, latency[0], self.max_latency)
 
     def _drive(self, q, qd, qc, qdc, u, pp, pc, drive):
         """Input that acts and the limiter flag, for the drive code (0 force, 1 voltage, 2 open)."""
@@ -426,17 +451,6 @@ class ClosedLoop:
         return ca.vertcat(ca.fmax(X["err"], en), ca.fmax(X["rate"], rn), ca.fmax(X["res"], res),
                           streak, ca.fmax(X["streak_max"], streak), X["sat"] + sat,
                           ca.fmax(X["bad"], ca.logic_not(inside)))
-
-    def compiled_step(self) -> ca.Function:
-        """The step as called in the hot loop: compiled C (cached) or the SX function."""
-        if self._compiled is None:
-            step = self.step_function()
-            if self.backend == "c":
-                self._compiled, self.compile_info = compile_c(step, self.cache)
-            else:
-                self._compiled, self.compile_info = step, {"seconds": 0.0, "cached": True, "path": None}
-            self.compile_info["instructions"] = step.n_instructions()
-        return self._compiled
 
     def _batch(self, K: int, n: int, trace: bool, shared: bool = True) -> ca.Function:
         """:func:`batch_function` of the compiled step (cached)."""
@@ -764,10 +778,30 @@ def _run_block(loop: ClosedLoop, X0: np.ndarray, REF: np.ndarray, K: int, seeds:
 
 def run_noise(seeds: Sequence, K: int, k: int) -> np.ndarray:
     """Standard-normal draws ``(2k, K n)``: run ``j``'s ``K`` columns from ``default_rng(seeds[j])``."""
-    W = np.empty((2 * k, K * len(seeds)))
+    return noise_draws(seeds, K, 2 * k)
+
+
+def noise_draws(seeds: Sequence, K: int, rows: int) -> np.ndarray:
+    """Standard-normal draws ``(rows, K n)``: run ``j``'s ``K`` columns from ``default_rng(seeds[j])``."""
+    W = np.empty((rows, K * len(seeds)))
     for j, s in enumerate(seeds):
-        W[:, j * K:(j + 1) * K] = np.random.default_rng(s).standard_normal((K, 2 * k)).T
+        W[:, j * K:(j + 1) * K] = np.random.default_rng(s).standard_normal((K, rows)).T
     return W
+
+
+def delay_line(buf, sample, latency, length: int) -> tuple:
+    """The sample ``latency`` periods old (0: this one) and the line shifted by one period (SX).
+
+    ``buf`` holds the last ``length`` samples, oldest first; ``latency`` is a symbolic integer
+    in ``0..length``.
+    """
+    nb = sample.shape[0]
+    if length == 0:
+        return sample, buf
+    late = sample
+    for j in range(1, length + 1):  # tap j = sample of period k - j, oldest first in buf
+        late = ca.if_else(latency == j, buf[(length - j) * nb:(length - j + 1) * nb], late)
+    return late, ca.vertcat(buf[nb:], sample)
 
 
 def batch_function(step: ca.Function, K: int, n: int, *, trace: bool = False, shared_reference: bool = True,
