@@ -324,6 +324,14 @@ def _residual_bound(r: float) -> str:
     return f"1e{math.ceil(math.log10(r))}"
 
 
+def _units_entry(md) -> dict:
+    """Units of the coordinates and inputs that declare them (names as in the manifest)."""
+    coords = [str(c.func) for c in md.q]
+    inputs = {str(u): md.units[str(u)] for u in md.inputs if str(u) in md.units}
+    inputs.update({str(m.voltage): "V" for m in md.motors})  # the motor mode's inputs
+    return {"coordinates": {c: md.units[c] for c in coords if c in md.units}, "inputs": inputs}
+
+
 def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> dict:
     md = d.model
 
@@ -343,6 +351,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())
                    if meth == "lagrange"},
         "constraints": [c.name for c in md.constraints] + [h.name for h in md.holonomic_constraints],
+        **({"units": _units_entry(md)} if md.units else {}),
         **({"partition": {"q1": [str(c.func) for c in md.partition.q1], "q2": [str(c.func) for c in md.partition.q2]}}
            if md.partition is not None else {}),
         **({"holonomic": [{"name": h.name, "dependent": str(h.dependent.func)} for h in md.holonomic_constraints]}

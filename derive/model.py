@@ -17,6 +17,7 @@ means a geometric point says so (``no_slip(..., geometric=True)``).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeAlias
@@ -272,6 +273,7 @@ class Model:
         self.crosscheck_spread: float = math.pi  # coordinates sampled in U(-spread, spread)
         self.loads: list = []
         self.inputs: list[sp.Symbol] = []
+        self.units: dict[str, str] = {}  # coordinate or input name -> unit, where declared
         self.motors: list[DCMotor] = []
         self.outputs: dict[str, sp.Expr] = {}
         self.output_groups: dict[str, list[str]] = {}
@@ -300,11 +302,24 @@ class Model:
         self.parameters.append(Parameter(sym, float(default), unit, doc, dom))
         return sym
 
-    def coordinates(self, names: str) -> list:
-        """Declare the generalized coordinates (dynamic symbols of time)."""
+    def coordinates(self, names: str, units: str | Sequence[str] | None = None) -> list:
+        """Declare the generalized coordinates (dynamic symbols of time).
+
+        ``units`` (optional, one per name: ``"m m rad"``, or a sequence such as ``["N m"]``) label them in the
+        manifest, for plots and reports.
+        """
         qs = list(dynamicsymbols(names, real=True, seq=True))
+        self.units.update(self._units(f"coordinates {names!r}", [str(q.func) for q in qs], units))
         self.q.extend(qs)
         return qs
+
+    def _units(self, what: str, names: list[str], units: str | Sequence[str] | None) -> dict[str, str]:
+        if units is None:
+            return {}
+        given = units.split() if isinstance(units, str) else [str(u) for u in units]
+        if len(given) != len(names):
+            raise ModelError(f"model {self.name!r}: {what}: {len(given)} units for {len(names)} names")
+        return dict(zip(names, given))
 
     def inertial_frame(self, name: str = "N") -> tuple[ReferenceFrame, Point]:
         """The inertial frame and a fixed origin point."""
@@ -313,9 +328,10 @@ class Model:
         self.origin.set_vel(self.frame, 0)
         return self.frame, self.origin
 
-    def input(self, names: str) -> list[sp.Symbol]:
-        """Declare named inputs (torques or forces)."""
+    def input(self, names: str, units: str | Sequence[str] | None = None) -> list[sp.Symbol]:
+        """Declare named inputs (torques or forces); ``units`` as for :meth:`coordinates`."""
         syms = list(sp.symbols(names, real=True, seq=True))
+        self.units.update(self._units(f"inputs {names!r}", [str(u) for u in syms], units))
         self.inputs.extend(syms)
         return syms
 

@@ -51,7 +51,7 @@ from runtime.trim import TrimResult
 from runtime.validation import as_bound, as_gain, as_matrix, as_samples, as_vector
 from runtime.validation import period as check_period
 
-__all__ = ["linearize", "LQRDesign", "lqr", "FeedbackRun", "FeedbackResults", "StateFeedbackLoop",
+__all__ = ["plant_dynamics", "linearize", "LQRDesign", "lqr", "FeedbackRun", "FeedbackResults", "StateFeedbackLoop",
            "state_names"]
 
 Backend = Literal["c", "sx"]
@@ -62,6 +62,18 @@ def state_names(model: GeneratedModel) -> list[str]:
     pl = ConstrainedPlant(model)
     coords = list(model.manifest["coordinates"])
     return coords + [coords[i] + "_d" for i in pl.independent]
+
+
+def plant_dynamics(model: GeneratedModel, p: ParamsLike = None) -> ca.Function:
+    """``(z, u) -> dz/dt`` of the plant state ``z = [q; nu]``, parameters bound (SX).
+
+    The continuous dynamics an :class:`runtime.mpc.LTVMPC` takes (``MPCSettings.discretization``
+    ``"zoh"`` or ``"rk4"``) for any generated model.
+    """
+    pl = ConstrainedPlant(model)
+    z, u = ca.SX.sym("z", pl.n_z), ca.SX.sym("u", pl.n_u)
+    return ca.Function(f"{model.name}_dynamics", [z, u], [pl.rhs(z, u, ca.DM(model.param_vector(p)))],
+                       ["x", "u"], ["x_dot"])
 
 
 def linearize(model: GeneratedModel, point: TrimResult) -> tuple[np.ndarray, np.ndarray]:
@@ -78,10 +90,9 @@ def linearize(model: GeneratedModel, point: TrimResult) -> tuple[np.ndarray, np.
     F : (n_z, n_z) ndarray
     G : (n_z, n_u) ndarray
     """
-    pl = ConstrainedPlant(model)
-    z, u = ca.SX.sym("z", pl.n_z), ca.SX.sym("u", pl.n_u)
-    rate = pl.rhs(z, u, ca.DM(point.p))
-    f = ca.Function("jacobians", [z, u], [ca.jacobian(rate, z), ca.jacobian(rate, u)])
+    f = plant_dynamics(model, point.p)
+    z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u", f.size1_in(1))
+    f = ca.Function("jacobians", [z, u], [ca.jacobian(f(z, u), z), ca.jacobian(f(z, u), u)])
     F, G = f(point.state(model), point.u)
     return np.asarray(F, dtype=float), np.asarray(G, dtype=float)
 

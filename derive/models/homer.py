@@ -41,14 +41,14 @@ def build() -> Model:
     gear = P("gear", 7.0, "1", "reducer ratio", "positive")
     V_max = P("V_max", 24.0, "V", "motor voltage limit", "positive")
 
-    x, y, psi, *thetas = md.coordinates("x y psi theta1 theta2 theta3")
+    x, y, psi, *thetas = md.coordinates("x y psi theta1 theta2 theta3", units="m m rad rad rad rad")
     md.independent_speeds = [x.diff(T), y.diff(T), psi.diff(T)]
     N, origin = md.inertial_frame("N")
     B = N.orientnew("B", "Axis", [psi, N.z])
     O = origin.locatenew("O_B", x * N.x + y * N.y)
     md.body("body", O, B, m1, izz=I_b)
 
-    forces_R, forces_L = md.input("F_R1 F_R2 F_R3"), md.input("F_L1 F_L2 F_L3")
+    forces_R, forces_L = md.input("F_R1 F_R2 F_R3", units="N N N"), md.input("F_L1 F_L2 F_L3", units="N N N")
     for i, (theta, phi) in enumerate(zip(thetas, phis)):
         k = i + 1
         C = B.orientnew(f"C{k}", "Axis", [theta, B.z])

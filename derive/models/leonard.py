@@ -38,7 +38,7 @@ def build() -> Model:
     f_V = P("f_V", 0.003, "N m s/rad", "viscous friction at the motor shaft", "nonnegative")
     N = P("N", 3.2727, "1", "reducer ratio", "positive")
 
-    x, y, phi = md.coordinates("x y phi")
+    x, y, phi = md.coordinates("x y phi", units="m m rad")
     md.independent_speeds = [y.diff(T), phi.diff(T)]  # Kane's choice in Appendix C
     I, O = md.inertial_frame("I")
     S = I.orientnew("S", "Axis", [-phi, I.z])  # s1 = cos(phi) i1 - sin(phi) i2, s2 = sin(phi) i1 + cos(phi) i2
@@ -53,7 +53,7 @@ def build() -> Model:
     md.body("body", B, S, m, izz=m * (L**2 + W**2) / 12)  # eq. 9
     md.no_slip("F_N", A, S.x, "body")  # eq. 21; reaction F_N along s1 (eq. 13)
 
-    C_R, C_L = md.input("C_R C_L")
+    C_R, C_L = md.input("C_R C_L", units=["N m", "N m"])
     md.force(right, C_R / R * S.y, "body")
     md.force(left, C_L / R * S.y, "body")
 

@@ -55,7 +55,7 @@ def build() -> Model:
     I_Fxx = P("I_Fxx", 0.1405, "kg m^2", "front wheel moment of inertia about a diameter", "positive")
     I_Fyy = P("I_Fyy", 0.28, "kg m^2", "front wheel moment of inertia about the axle", "positive")
 
-    x, y, psi, phi, theta, th_R, delta, th_F = md.coordinates("x y psi phi theta th_R delta th_F")
+    x, y, psi, phi, theta, th_R, delta, th_F = md.coordinates("x y psi phi theta th_R delta th_F", units="m m rad rad rad rad rad rad")
     md.independent_speeds = [phi.diff(T), th_R.diff(T), delta.diff(T)]
     N, O = md.inertial_frame("N")
     md.gravity(g * N.z)
@@ -87,7 +87,7 @@ def build() -> Model:
     md.rolling_disc("rear", "rear_wheel", hub_R, B.y, r_R)  # placed on the ground by x, y
     md.rolling_disc("front", "front_wheel", hub_F, H.y, r_F, dependent=theta)
 
-    T_phi, T_delta = md.input("T_phi T_delta")
+    T_phi, T_delta = md.input("T_phi T_delta", units=["N m", "N m"])
     md.torque(T_phi * Y.x, "rear_frame")
     md.torque(T_delta * B.z, "front_frame")
     md.torque(-T_delta * B.z, "rear_frame")

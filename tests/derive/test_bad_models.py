@@ -145,3 +145,13 @@ def test_inertia_entries_are_keyword_only_in_sympys_order():
     b = md.bodies[0]
     with pytest.raises(TypeError):
         md.body("other", b.masscenter, b.frame, 1.0, 0.2)  # type: ignore[misc]
+
+
+def test_units_must_match_the_names():
+    from derive.model import Model, ModelError
+
+    md = Model("units")
+    with pytest.raises(ModelError, match="coordinates 'x y': 1 units for 2 names"):
+        md.coordinates("x y", units="m")
+    with pytest.raises(ModelError, match="inputs 'F': 2 units for 1 names"):
+        md.input("F", units=["N", "N"])

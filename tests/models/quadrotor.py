@@ -28,13 +28,13 @@ def build(name: str = "quadrotor") -> Model:
     k_tau = P("k_tau", 0.016, "m", "rotor drag torque per unit thrust", "positive")
     g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
 
-    x, y, z, psi, theta, phi = md.coordinates("x y z psi theta phi")
+    x, y, z, psi, theta, phi = md.coordinates("x y z psi theta phi", units="m m m rad rad rad")
     N, O = md.inertial_frame("N")
     B = N.orientnew("B", "Body", [psi, theta, phi], "ZYX")
     G = O.locatenew("G", x * N.x + y * N.y + z * N.z)
     md.body("body", G, B, m, ixx=Ixx, iyy=Iyy, izz=Izz)
     md.gravity(-g * N.z)
-    thrusts = md.input("T1 T2 T3 T4")
+    thrusts = md.input("T1 T2 T3 T4", units="N N N N")
     for Ti, arm, s in zip(thrusts, (B.x, B.y, -B.x, -B.y), SPIN):
         md.force(G.locatenew(f"R{len(md.loads)}", l * arm), Ti * B.z, "body")
         md.torque(-s * k_tau * Ti * B.z, "body")

@@ -129,3 +129,32 @@ def test_whipple_lean_recovery_with_constraints():
     np.testing.assert_allclose(bike.constraint_matrix(q) @ qd, 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="enters the rate"):
         lqr(bike, point, [1.0], [1.0, 1.0], 0.01, states=["phi"])
+
+
+def test_mpc_in_the_loop_equals_lqr_and_respects_its_limits(quadrotor, design, loop):
+    """The OSQP MPC on the generated quadrotor, called once per period by the Python loop.
+
+    Linearized about the (constant) hover reference with the DARE terminal weight, the MPC's
+    stage models are the LQR's ZOH model and, while no bound is active, its law is the LQR law;
+    the difference is OSQP's tolerance. With thrust bounds the MPC keeps them itself.
+    """
+    from runtime.mpc import LTVMPC, MPCSettings
+    from runtime.state_feedback import plant_dynamics
+
+    reference = np.r_[design.z0, design.u0]
+    settings = MPCSettings(horizon=20, Ts=TS, Q=np.diag(Q), R=np.diag(R), linearize_about="reference",
+                           eps_abs=1e-9, eps_rel=1e-9, check_termination=25)
+    mpc = LTVMPC(plant_dynamics(quadrotor), settings)
+    small = offset(0.05)
+    run = loop.simulate_python(small, reference, FeedbackRun(design.K), Ts=TS, steps=100,
+                               controller=lambda k, z: mpc.step(z, design.z0, design.u0))
+    lqr_run = loop.simulate(small, reference, [FeedbackRun(design.K)], Ts=TS, steps=100, trace=True)
+    np.testing.assert_allclose(run.u, lqr_run.trace["u"][0], atol=1e-6)
+    np.testing.assert_allclose(run.x, lqr_run.trace["z"][0], atol=1e-7)
+    bounded = LTVMPC(plant_dynamics(quadrotor), MPCSettings(horizon=20, Ts=TS, Q=np.diag(Q), R=np.diag(R),
+                                                            u_min=2.5, u_max=3.3))
+    run = loop.simulate_python(offset(), reference, FeedbackRun(design.K), Ts=TS, steps=STEPS,
+                               controller=lambda k, z: bounded.step(z, design.z0, design.u0))
+    assert np.min(run.u) >= 2.5 - 1e-6 and np.max(run.u) <= 3.3 + 1e-6
+    assert bounded.stats.fallbacks == 0
+    np.testing.assert_allclose(run.x[-1], design.z0, atol=5e-3)
