@@ -168,3 +168,18 @@ def test_nominal_no_input_can_hold_is_refused():
     with pytest.raises(ModelError, match=r"'pendulum2': the nominal motion is not steady with the best inputs .*no input "
                                          r"holds it.*independent accelerations"):
         derive(md, samples=20)
+
+
+def test_nominal_input_of_a_3d_model_is_solved_from_steady_motion(quadrotor):
+    """The 3-D route: a hovering quadrotor, six independent accelerations for four thrusts (the
+    normal equations, consistent), gives m g / 4 per rotor, as runtime.trim does from the forward dynamics."""
+    from runtime.trim import trim
+
+    for over in ({}, {"m": 2.0, "g": 3.7, "l": 0.3}):
+        p = quadrotor.param_vector(over)
+        m, g = (p[quadrotor.param_names.index(k)] for k in ("m", "g"))
+        u0 = quadrotor.nominal_input(p)
+        assert u0 == pytest.approx(np.full(4, m * g / 4), rel=1e-12)
+        rest = {n: 0.0 for n in quadrotor.manifest["coordinates"]}
+        rest.update({f"{n}_d": 0.0 for n in rest})
+        assert trim(quadrotor, rest, p=p).u == pytest.approx(u0, rel=1e-12)
