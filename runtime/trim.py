@@ -13,10 +13,14 @@ fixes some of them to values and leaves the others free; the equations are
 
 The residual and its exact Jacobian are one CasADi SX graph built from the generated
 functions' SX (``GeneratedFunction.sx``), parameters embedded. The solver is SciPy's
-trust-region reflective least squares (``scipy.optimize.least_squares``, ``method='trf'``) with
-CasADi's Jacobian: a trust region converges from guesses where a plain Newton step would
-diverge, and it works for square, over-determined (consistent, e.g. hover: six accelerations
-for four thrusts) and under-determined systems alike. After it, the solution is judged:
+least squares (``scipy.optimize.least_squares``) with CasADi's exact Jacobian: Levenberg-Marquardt
+(MINPACK) when there are at least as many equations as free unknowns, the trust-region reflective
+method otherwise (MINPACK needs the former). Both are globalized (a trust region or a damping
+that shrinks the step until the residual falls), so they converge from guesses where a plain
+Newton step diverges, and least squares covers square, over-determined (consistent, e.g. hover:
+six accelerations for four thrusts) and under-determined systems alike, which a root finder
+(CasADi's ``rootfinder`` needs a square system) or an NLP solver (IPOPT, an extra dependency
+at run time, for what is a least-squares problem) does not. After it, the solution is judged:
 
 * the largest residual above ``tol``: no solution (:class:`TrimError` naming the worst
   equations), unless ``solution='least_squares'`` accepts the best fit;

@@ -99,3 +99,13 @@ def test_homer_at_rest_and_cruising():
         assert np.sin(cruise["psi"] + res.values[c] - heading) == pytest.approx(0.0, abs=1e-10)
     np.testing.assert_allclose(res.u, 0.0, atol=1e-10)
     np.testing.assert_allclose(homer.constraint_matrix(res.q) @ res.qd, 0.0, atol=1e-12)
+
+
+def test_least_squares_accepts_the_best_fit(quadrotor):
+    """Tilted by theta with level thrust: no exact hover; the best fit cancels gravity along the body
+    axis, ``4 T cos(theta) = m g`` (least squares over x and z accelerations), and reports the rest."""
+    m, g, th = quadrotor.param("m"), quadrotor.param("g"), 0.1
+    res = trim(quadrotor, {**REST, "theta": th}, solution="least_squares")
+    total = m * g * np.cos(th)  # minimizes (4T sin/m)^2 + (4T cos/m - g)^2
+    np.testing.assert_allclose(res.u, np.full(4, total / 4), rtol=1e-10)
+    assert res.residual_max == pytest.approx(g * np.sin(th) * np.cos(th), rel=1e-10)  # the x acceleration left
