@@ -789,7 +789,7 @@ def noise_draws(seeds: Sequence, K: int, rows: int) -> np.ndarray:
     return W
 
 
-def delay_line(buf, sample, latency, length: int) -> tuple:
+def delay_line(buf: ca.SX, sample: ca.SX, latency: ca.SX, length: int) -> tuple[ca.SX, ca.SX]:
     """The sample ``latency`` periods old (0: this one) and the line shifted by one period (SX).
 
     ``buf`` holds the last ``length`` samples, oldest first; ``latency`` is a symbolic integer
