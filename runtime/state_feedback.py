@@ -22,6 +22,10 @@ computed-torque loop (:func:`runtime.closed_loop.batch_function`, :func:`runtime
 no Python runs per period, and everything that varies between runs (plant parameters, the
 law's ``theta``, noise level, latency, limits, period) is an input of the one compiled function.
 
+Sizes come from the plant (``n_z = n_q + n_nu``), never from ``len(q) == len(qd)``; with
+coordinates on a manifold (unit quaternions) the default law's error ``z - z_ref`` would be
+the place to use the model's ``difference``.
+
 Any law that is a CasADi function fits (``law=``). A controller that is not, such as the OSQP
 MPC of :mod:`runtime.mpc`, runs in :meth:`StateFeedbackLoop.simulate_python`: the same period
 (noise, delay line, limits, the same RK4 plant step compiled) with the controller called from

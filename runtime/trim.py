@@ -32,8 +32,8 @@ at run time, for what is a least-squares problem) does not. After it, the soluti
 
 Residuals are in the equations' own units (accelerations, constraint speeds, outputs), so
 ``tol`` is absolute; the rank is decided on the Jacobian with its columns scaled to unit norm
-(the unknowns' units differ), with singular values below ``rank_tol`` times the largest
-counting as zero.
+(the unknowns' units differ; columns below ``rank_tol`` times the largest count as zero), with
+singular values below ``rank_tol`` times the largest counting as zero.
 """
 
 from __future__ import annotations
@@ -299,10 +299,13 @@ def _min_norm_gauss_newton(fun, jac, w0: np.ndarray, iterations: int = 100) -> n
 
 
 def _rank(J: np.ndarray, free: list[str], rank_tol: float) -> tuple[int, list[str]]:
-    """Rank of ``J`` (columns scaled to unit norm) and the unknowns along its null space."""
+    """Rank of ``J`` (columns scaled to unit norm) and the unknowns along its null space.
+
+    Columns below ``rank_tol`` times the largest are zero: the unknown does not enter the equations.
+    """
     norms = np.linalg.norm(J, axis=0)
-    dead = norms == 0.0
-    Js = J / np.where(dead, 1.0, norms)
+    dead = norms <= rank_tol * np.max(norms, initial=0.0)  # round-off columns: scaling would make them count
+    Js = np.where(dead, 0.0, J / np.where(dead, 1.0, norms))
     _, s, Vt = np.linalg.svd(Js)
     s_max = s[0] if s.size else 0.0
     rank = int(np.sum(s > rank_tol * s_max)) if s_max > 0 else 0

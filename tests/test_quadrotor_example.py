@@ -56,7 +56,7 @@ def test_hover_lqr_and_mpc(example):
     assert U[1:].max() <= hi + 1e-12 and U[1:].min() >= lo - 1e-12
     assert np.all(res.saturated_fraction[1:] > 0) and res.saturated_fraction[0] == 0
     assert np.all(np.abs(res.final[1:, [x, alpha]]) < 0.05)  # noisy, late and limited, still near hover
-    mpc, run = hover.mpc_run(model, point, loop, steps=150, jit=False)
+    mpc, run = hover.mpc_run(model, point, loop, steps=150)
     assert run.u.max() <= hi + 1e-5 and run.u.min() >= lo - 1e-5 and mpc.stats.fallbacks == 0
     assert abs(run.x[-1, x]) < 0.02 and abs(run.x[-1, alpha]) < 0.02
 

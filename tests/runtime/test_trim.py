@@ -109,3 +109,25 @@ def test_least_squares_accepts_the_best_fit(quadrotor):
     total = m * g * np.cos(th)  # minimizes (4T sin/m)^2 + (4T cos/m - g)^2
     np.testing.assert_allclose(res.u, np.full(4, total / 4), rtol=1e-10)
     assert res.residual_max == pytest.approx(g * np.sin(th) * np.cos(th), rel=1e-10)  # the x acceleration left
+
+
+def test_free_attitude_leaves_yaw_undetermined(quadrotor):
+    """Hover with the attitude free: roll and pitch come out level, yaw is any (named as undetermined)."""
+    fixed = {k: v for k, v in REST.items() if k not in ("psi", "theta", "phi")}
+    guess = {"psi": 0.4, "theta": 0.2, "phi": -0.3, "T1": 1.0}
+    with pytest.raises(TrimError, match=r"1 of 7 free unknowns undetermined.*: psi\. Fix"):
+        trim(quadrotor, fixed, guess=guess)
+    res = trim(quadrotor, fixed, guess=guess, solution="min_norm")
+    assert res.undetermined == ["psi"] and res.rank == 6
+    assert abs(res.values["theta"]) < 1e-12 and abs(res.values["phi"]) < 1e-12
+    m, g = quadrotor.param("m"), quadrotor.param("g")
+    np.testing.assert_allclose(res.u, np.full(4, m * g / 4), rtol=1e-10)
+
+
+def test_bicycle_trim_from_a_poor_guess():
+    bike = runtime.load("whipple")
+    fixed = {"x": 0.0, "y": 0.0, "psi": 0.0, "phi": 0.0, "th_R": 0.0, "delta": 0.0, "th_F": 0.0,
+             "phi_d": 0.0, "delta_d": 0.0, "th_R_d": -5.0 / bike.param("r_R")}
+    res = trim(bike, fixed, guess={"theta": 1.0, "x_d": -3.0, "T_delta": 5.0})
+    assert res.values["theta"] == pytest.approx(bike.param("lambda"), abs=1e-12)
+    assert res.values["x_d"] == pytest.approx(5.0, rel=1e-12)

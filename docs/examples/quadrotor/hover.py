@@ -59,8 +59,12 @@ def lqr_runs(model: runtime.GeneratedModel, point: runtime.TrimResult, *, runs: 
 
 
 def mpc_run(model: runtime.GeneratedModel, point: runtime.TrimResult, loop: StateFeedbackLoop, *,
-            steps: int = 300, horizon: int = 20, jit: bool = True):
-    """The OSQP MPC (thrusts bounded to ``THRUST_RANGE``) on the same plant, from Python each period."""
+            steps: int = 300, horizon: int = 20, jit: bool = False):
+    """The OSQP MPC (thrusts bounded to ``THRUST_RANGE``) on the same plant, from Python each period.
+
+    ``jit=True`` compiles the horizon linearization: faster per step, after a one-time gcc build that
+    for this model outweighs a run of a few hundred steps on CasADi's virtual machine.
+    """
     lo, hi = (f * point.u for f in THRUST_RANGE)
     settings = MPCSettings(horizon=horizon, Ts=TS, Q=np.diag(Q), R=np.diag(R), u_min=lo, u_max=hi, jit=jit)
     mpc = LTVMPC(plant_dynamics(model, point.p), settings)
