@@ -131,3 +131,21 @@ def test_bicycle_trim_from_a_poor_guess():
     res = trim(bike, fixed, guess={"theta": 1.0, "x_d": -3.0, "T_delta": 5.0})
     assert res.values["theta"] == pytest.approx(bike.param("lambda"), abs=1e-12)
     assert res.values["x_d"] == pytest.approx(5.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["torque", "motor"])
+def test_leonard_straight_line(mode):
+    """Straight along y at V: no lateral speed (the no-slip constraint), no wheel torque without drag;
+    with the motors, each voltage covers the back-EMF and the shaft's viscous friction at the motor rate
+    ``N V / R``: ``u = k_E N w + R_a f_V N w / k_T`` (and equals the emitted nominal input)."""
+    leo = runtime.load("leonard")
+    V = leo.param("V")
+    res = trim(leo, {"x": 0.0, "y": 0.0, "phi": 0.0, "y_d": V, "phi_d": 0.0}, mode=mode)
+    assert res.values["x_d"] == pytest.approx(0.0, abs=1e-12)
+    if mode == "torque":
+        np.testing.assert_allclose(res.u, 0.0, atol=1e-12)
+        return
+    k_E, N, R_a, f_V, k_T = (leo.param(k) for k in ("k_E", "N", "R_a", "f_V", "k_T"))
+    w = N * V / leo.param("R")
+    np.testing.assert_allclose(res.u, np.full(2, k_E * w + R_a * f_V * w / k_T), rtol=1e-12)
+    np.testing.assert_allclose(res.u, leo.nominal_input_motor(), rtol=1e-12)
