@@ -149,3 +149,12 @@ def test_leonard_straight_line(mode):
     w = N * V / leo.param("R")
     np.testing.assert_allclose(res.u, np.full(2, k_E * w + R_a * f_V * w / k_T), rtol=1e-12)
     np.testing.assert_allclose(res.u, leo.nominal_input_motor(), rtol=1e-12)
+
+
+def test_free_list_holds_the_rest_at_the_guess(quadrotor):
+    """With ``free`` given, unknowns neither fixed nor free stay at their guess (here z at 2 m)."""
+    res = trim(quadrotor, {}, free=["T1", "T2", "T3", "T4"], guess={"z": 2.0})
+    assert res.values["z"] == 2.0 and res.free == ["T1", "T2", "T3", "T4"]
+    np.testing.assert_allclose(res.u, np.full(4, quadrotor.param("m") * quadrotor.param("g") / 4), rtol=1e-12)
+    with pytest.raises(TrimError, match="nothing is free"):
+        trim(quadrotor, {}, free=[])
