@@ -268,6 +268,60 @@ class ConstrainedPlant:
         """Size of the integrated state ``[q; nu]``."""
         return self.n_q + self.n_nu
 
+    @property
+    def n_e(self) -> int:
+        """Size of the state's tangent space (errors, linearizations): ``n_v + n_nu`` (``n_z`` unless
+        the model has quaternion coordinates)."""
+        return self.n_v + self.n_nu
+
+    def error(self, z: Symbolic, z_ref: Symbolic) -> Symbolic:
+        """``z - z_ref`` in the tangent space: ``[difference(q_ref, q); nu - nu_ref]``."""
+        if not self._group:
+            return z - z_ref
+        q, nu, qr, nur = z[:self.n_q], z[self.n_q:], z_ref[:self.n_q], z_ref[self.n_q:]
+        if isinstance(z, np.ndarray):
+            return np.r_[np.asarray(self.model.difference(qr, q)).ravel(), nu - nur]
+        return ca.vertcat(self.model.function("difference").sx(qr, q), nu - nur)
+
+    def perturb(self, z: Symbolic, e: Symbolic) -> Symbolic:
+        """``z + e`` for a tangent vector ``e``: ``[integrate(q, e_q); nu + e_nu]`` (the inverse of :meth:`error`)."""
+        if not self._group:
+            return z + e
+        q, nu = z[:self.n_q], z[self.n_q:]
+        if isinstance(z, np.ndarray):
+            return np.r_[np.asarray(self.model.integrate(q, e[:self.n_v], 1.0)).ravel(), nu + e[self.n_v:]]
+        assert self._integrate is not None
+        return ca.vertcat(self._integrate(q, e[:self.n_v], 1.0), nu + e[self.n_v:])
+
+    def tangent_rates(self, z0: Symbolic, e: Symbolic, u: Symbolic, p: Symbolic) -> Symbolic:
+        """``de/dt`` of the tangent coordinates ``e`` about ``z0`` (``z = perturb(z0, e)``), exact to
+        first order at ``e = 0`` (``dq_e/dt = dexp^-1(qd) = qd + [q_e, qd] / 2 + ...``): their
+        Jacobians at ``e = 0`` are the linearization in the tangent space."""
+        z = self.perturb(z0, e)
+        rate, qd = reduced_rates(self._fd, self._A, z, u, p, self.independent, self.dependent)
+        if not self._group:
+            return rate
+        assert self._bracket is not None
+        return ca.vertcat(qd + self._bracket(e[:self.n_v], qd) / 2, rate[self.n_v:])
+
+    def tangent_names(self) -> list[str]:
+        """Names of the tangent coordinates ``[q_e; nu]``: a plain coordinate's own, ``delta_<speed>``
+        for a joint's quaternion block, then the independent speeds."""
+        man = self.model.manifest
+        coords, speeds = list(man["coordinates"]), list(man.get("speeds") or [c + "_d" for c in man["coordinates"]])
+        names: list[str] = []
+        blocks = {g["q"][0]: g for g in man.get("configuration", [])}
+        i = 0
+        while i < len(coords):
+            g = blocks.get(i)
+            if g is None:
+                names.append(coords[i])
+                i += 1
+            else:
+                names += [f"delta_{speeds[v]}" for v in g["v"]]
+                i += len(g["q"])
+        return names + [speeds[i] for i in self.independent]
+
     def speeds(self, q: Symbolic, nu: Symbolic, p: Symbolic) -> Symbolic:
         """All speeds ``qd`` from the independent ones: ``A(q) qd = 0`` solved for the rest."""
         A = self._A(q, p) if self._A is not None else None

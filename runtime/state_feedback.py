@@ -22,9 +22,12 @@ computed-torque loop (:func:`runtime.closed_loop.batch_function`, :func:`runtime
 no Python runs per period, and everything that varies between runs (plant parameters, the
 law's ``theta``, noise level, latency, limits, period) is an input of the one compiled function.
 
-Sizes come from the plant (``n_z = n_q + n_nu``), never from ``len(q) == len(qd)``; with
-coordinates on a manifold (unit quaternions) the default law's error ``z - z_ref`` would be
-the place to use the model's ``difference``.
+Sizes come from the plant (``n_z = n_q + n_nu``), never from ``len(q) == len(qd)``. With
+coordinates on a manifold (unit quaternions: ``n_q > n_v``) errors, noise, linearizations and
+gains live in the tangent space (``n_e = n_v + n_nu`` entries, :func:`error_names`): the error is
+``[difference(q_ref, q); nu - nu_ref]`` and noise enters through ``integrate``
+(:meth:`runtime.plant.ConstrainedPlant.error`, ``perturb``); for plain coordinates these are
+``z - z_ref`` and ``z + noise``.
 
 Any law that is a CasADi function fits (``law=``). A controller that is not, such as the OSQP
 MPC of :mod:`runtime.mpc`, runs in :meth:`StateFeedbackLoop.simulate_python`: the same period
@@ -56,7 +59,7 @@ from runtime.validation import as_bound, as_gain, as_matrix, as_samples, as_vect
 from runtime.validation import period as check_period
 
 __all__ = ["plant_dynamics", "linearize", "LQRDesign", "lqr", "FeedbackRun", "FeedbackResults", "StateFeedbackLoop",
-           "state_names"]
+           "state_names", "error_names"]
 
 Backend = Literal["c", "sx"]
 
@@ -68,20 +71,33 @@ def state_names(model: GeneratedModel) -> list[str]:
     return coords + [coords[i] + "_d" for i in pl.independent]
 
 
+def error_names(model: GeneratedModel) -> list[str]:
+    """Names of the tangent-space state (errors, gains, linearizations): :func:`state_names` for plain
+    coordinates; ``delta_<speed>`` in place of a joint's quaternion block."""
+    return ConstrainedPlant(model).tangent_names()
+
+
 def plant_dynamics(model: GeneratedModel, p: ParamsLike = None) -> ca.Function:
     """``(z, u) -> dz/dt`` of the plant state ``z = [q; nu]``, parameters bound (SX).
 
     The continuous dynamics an :class:`runtime.mpc.LTVMPC` takes (``MPCSettings.discretization``
-    ``"zoh"`` or ``"rk4"``) for any generated model.
+    ``"zoh"`` or ``"rk4"``) for any generated model with plain coordinates.
     """
     pl = ConstrainedPlant(model)
+    if pl.n_e != pl.n_z:
+        raise ValueError(f"plant_dynamics({model.name}): the model has quaternion coordinates "
+                         f"({[g['joint'] for g in model.manifest['configuration']]}), and the MPC's state is a "
+                         "vector; use the tangent-space linearization (linearize) and the state-feedback loop")
     z, u = ca.SX.sym("z", pl.n_z), ca.SX.sym("u", pl.n_u)
     return ca.Function(f"{model.name}_dynamics", [z, u], [pl.rhs(z, u, ca.DM(model.param_vector(p)))],
                        ["x", "u"], ["x_dot"])
 
 
 def linearize(model: GeneratedModel, point: TrimResult) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, G)``: the Jacobians of ``dz/dt`` with respect to ``z`` and ``u`` at a trim.
+    """``(F, G)``: the Jacobians of the state's rate with respect to the state and ``u`` at a trim.
+
+    The state is the tangent one (:func:`error_names`): ``z`` itself for plain coordinates, and
+    ``[q_e; nu]`` with ``q = integrate(q0, q_e)`` for quaternion coordinates (``n_e = n_v + n_nu``).
 
     Parameters
     ----------
@@ -91,13 +107,15 @@ def linearize(model: GeneratedModel, point: TrimResult) -> tuple[np.ndarray, np.
 
     Returns
     -------
-    F : (n_z, n_z) ndarray
-    G : (n_z, n_u) ndarray
+    F : (n_e, n_e) ndarray
+    G : (n_e, n_u) ndarray
     """
-    f = plant_dynamics(model, point.p)
-    z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u", f.size1_in(1))
-    f = ca.Function("jacobians", [z, u], [ca.jacobian(f(z, u), z), ca.jacobian(f(z, u), u)])
-    F, G = f(point.state(model), point.u)
+    pl = ConstrainedPlant(model)
+    e, u = ca.SX.sym("e", pl.n_e), ca.SX.sym("u", pl.n_u)
+    z0 = ca.DM(point.state(model))
+    rate = pl.tangent_rates(z0, e, u, ca.DM(model.param_vector(point.p)))
+    f = ca.Function("jacobians", [e, u], [ca.jacobian(rate, e), ca.jacobian(rate, u)])
+    F, G = f(np.zeros(pl.n_e), point.u)
     return np.asarray(F, dtype=float), np.asarray(G, dtype=float)
 
 
@@ -107,8 +125,8 @@ class LQRDesign:
 
     Attributes
     ----------
-    K : (n_u, n_z) ndarray
-        The gain on the whole plant state (zero columns for states left out of the design).
+    K : (n_u, n_e) ndarray
+        The gain on the whole (tangent) plant state (zero columns for states left out of the design).
     S : ndarray
         The DARE solution of the designed states.
     poles : ndarray
@@ -148,7 +166,7 @@ def lqr(model: GeneratedModel, point: TrimResult, Q: ArrayLike, R: ArrayLike, Ts
     Ts : float
         Sample period [s].
     states : sequence of str, optional
-        Plant states to design on (:func:`state_names`); default all. The others must not
+        Plant states to design on (:func:`error_names`); default all. The others must not
         enter the designed states' rates (checked), since the gain ignores them.
 
     Returns
@@ -156,7 +174,7 @@ def lqr(model: GeneratedModel, point: TrimResult, Q: ArrayLike, R: ArrayLike, Ts
     LQRDesign
     """
     Ts = check_period(Ts)
-    names = state_names(model)
+    names = error_names(model)
     chosen = list(names if states is None else states)
     bad = [s for s in chosen if s not in names]
     if bad:
@@ -187,11 +205,11 @@ class FeedbackRun:
     Parameters
     ----------
     theta : array_like
-        The law's parameters (the default linear law: the gain ``K``, ``(n_u, n_z)``).
+        The law's parameters (the default linear law: the gain ``K``, ``(n_u, n_e)``).
     plant : parameters
         None (defaults), a dict of overrides by name, or a full vector.
-    sigma : float or (n_z,) array_like
-        Standard deviations of the measurement noise on ``z``.
+    sigma : float or (n_e,) array_like
+        Standard deviations of the measurement noise on the (tangent) state.
     seed : int or tuple of int
         Seed of this run's noise (``numpy.random.default_rng(seed)``).
     latency_steps : int
@@ -222,7 +240,7 @@ class FeedbackResults:
     final : (R, n_z) ndarray
         Plant state after the horizon.
     error_max : (R,) ndarray
-        Largest ``|z - z_ref|_2`` at the instants ``t_k``.
+        Largest ``|z - z_ref|_2`` (in the tangent space) at the instants ``t_k``.
     saturated_fraction : (R,) ndarray
         Share of periods with the input on a limit.
     trace : dict or None
@@ -248,7 +266,7 @@ class StateFeedbackLoop(CompiledStep):
     model : GeneratedModel
     law : casadi.Function, optional
         ``(z_measured (n_z,), z_ref (n_z,), u_ref (n_u,), theta (n_theta,)) -> u (n_u,)``;
-        default the linear law with ``theta = vec(K)`` (column-major, ``n_u n_z`` entries).
+        default the linear law with ``theta = vec(K)`` (column-major, ``n_u n_e`` entries).
     substeps : int
         RK4 substeps per period.
     max_latency_steps : int
@@ -281,9 +299,10 @@ class StateFeedbackLoop(CompiledStep):
         self.n_z, self.n_u, self.n_p = pl.n_z, pl.n_u, pl.n_p
 
     def _linear_law(self) -> ca.Function:
-        n_z, n_u = self.plant.n_z, self.plant.n_u
-        zm, zr, ur, th = ca.SX.sym("z", n_z), ca.SX.sym("z_ref", n_z), ca.SX.sym("u_ref", n_u), ca.SX.sym("K", n_u * n_z)
-        return ca.Function("linear_law", [zm, zr, ur, th], [ur - ca.reshape(th, n_u, n_z) @ (zm - zr)],
+        pl = self.plant
+        n_z, n_u, n_e = pl.n_z, pl.n_u, pl.n_e
+        zm, zr, ur, th = ca.SX.sym("z", n_z), ca.SX.sym("z_ref", n_z), ca.SX.sym("u_ref", n_u), ca.SX.sym("K", n_u * n_e)
+        return ca.Function("linear_law", [zm, zr, ur, th], [ur - ca.reshape(th, n_u, n_e) @ pl.error(zm, zr)],
                            ["z", "z_ref", "u_ref", "theta"], ["u"])
 
     def _check_law(self, law: ca.Function) -> ca.Function:
@@ -301,7 +320,7 @@ class StateFeedbackLoop(CompiledStep):
 
     def _cfg_layout(self) -> dict[str, int]:
         pl = self.plant
-        return {"p": pl.n_p, "theta": self.n_theta, "sigma": pl.n_z, "Ts": 1, "latency": 1,
+        return {"p": pl.n_p, "theta": self.n_theta, "sigma": pl.n_e, "Ts": 1, "latency": 1,
                 "u_min": pl.n_u, "u_max": pl.n_u}
 
     # ------------------------------------------------------------------ the step
@@ -309,15 +328,15 @@ class StateFeedbackLoop(CompiledStep):
         """``(x, ref [z_ref; u_ref], noise (n_z,), cfg) -> (x_next, y [z; u; saturated])`` (SX)."""
         pl, n_z, n_u = self.plant, self.plant.n_z, self.plant.n_u
         x, ref = ca.SX.sym("x", sum(self._layout().values())), ca.SX.sym("ref", n_z + n_u)
-        w, cfg = ca.SX.sym("noise", n_z), ca.SX.sym("cfg", sum(self._cfg_layout().values()))
+        w, cfg = ca.SX.sym("noise", pl.n_e), ca.SX.sym("cfg", sum(self._cfg_layout().values()))
         X, C = self._split(x, self._layout()), self._split(cfg, self._cfg_layout())
         z, zr, ur = X["z"], ref[:n_z], ref[n_z:]
-        late, buf = delay_line(X["buf"], z + C["sigma"] * w, C["latency"][0], self.max_latency)
+        late, buf = delay_line(X["buf"], pl.perturb(z, C["sigma"] * w), C["latency"][0], self.max_latency)
         u = self.law(late, zr, ur, C["theta"])
         u_act = ca.fmin(ca.fmax(u, C["u_min"]), C["u_max"])
         sat = ca.norm_inf(u_act - u) > 1e-12 * (1 + ca.norm_inf(u))
         z_next = pl.rk4(z, u_act, C["p"], C["Ts"][0] / self.substeps, self.substeps)
-        err = ca.norm_2(z - zr)
+        err = ca.norm_2(pl.error(z, zr))
         stats = ca.vertcat(ca.fmax(X["err"], ca.if_else(err == err, err, ca.inf)), X["sat"] + sat)
         return ca.Function("feedback_step", [x, ref, w, cfg], [ca.vertcat(z_next, buf, stats), ca.vertcat(z, u_act, sat)],
                            ["x", "ref", "noise", "cfg"], ["x_next", "y"])
@@ -325,14 +344,14 @@ class StateFeedbackLoop(CompiledStep):
     # ------------------------------------------------------------------ inputs
     def run_constants(self, run: FeedbackRun, Ts: float) -> np.ndarray:
         """Packed per-run constants (the compiled step's ``cfg``)."""
-        n_z, n_u = self.plant.n_z, self.plant.n_u
+        n_e, n_u = self.plant.n_e, self.plant.n_u
         if run.latency_steps > self.max_latency:
             raise ValueError(f"FeedbackRun.latency_steps = {run.latency_steps} exceeds max_latency_steps = "
                              f"{self.max_latency}")
         theta = np.asarray(run.theta, dtype=float)
         theta = theta.ravel(order="F") if theta.ndim == 2 else theta.ravel()
         theta = as_vector("FeedbackRun.theta", theta, self.n_theta)
-        sigma = as_gain("FeedbackRun.sigma", run.sigma, n_z)
+        sigma = as_gain("FeedbackRun.sigma", run.sigma, n_e)
         if np.any(sigma < 0):
             raise ValueError(f"FeedbackRun.sigma must be >= 0, got {sigma}")
         lo = as_bound("FeedbackRun.u_min", run.u_min, n_u, -np.inf)
@@ -395,7 +414,7 @@ class StateFeedbackLoop(CompiledStep):
         if key not in self._batches:
             self._batches[key] = batch_function(self.compiled_step(), K, n, trace=trace, threads=self.threads)
         t0 = time.perf_counter()
-        out = self._batches[key](X0, ref.T, noise_draws([r.seed for r in runs], K, n_z), cfgs)
+        out = self._batches[key](X0, ref.T, noise_draws([r.seed for r in runs], K, self.plant.n_e), cfgs)
         seconds = time.perf_counter() - t0
         final = np.asarray(out[0] if trace else out).T
         S = self._split(final.T, self._layout())
@@ -431,11 +450,11 @@ class StateFeedbackLoop(CompiledStep):
         step = self._plant_step(Ts)
         z = as_vector("simulate_python: z0", z0, n_z)
         line = [z.copy() for _ in range(self.max_latency)]
-        W = noise_draws([run.seed], K, n_z).T
+        W = noise_draws([run.seed], K, self.plant.n_e).T
         L = run.latency_steps
         Z, U, sat, times = [z], np.zeros((K, n_u)), np.zeros(K, bool), np.zeros(K)
         for k in range(K):
-            sample = z + C["sigma"] * W[k]
+            sample = self.plant.perturb(z, C["sigma"] * W[k])
             late = sample if L == 0 else line[self.max_latency - L]
             if self.max_latency:
                 line = line[1:] + [sample]

@@ -47,3 +47,26 @@ def build(name: str = "quadrotor") -> Model:
         outputs={"H_pos": ["pos_x", "pos_y", "pos_z"]},
     )
     return md
+
+
+def build_free(name: str = "quadrotor_free") -> Model:
+    """The same quadrotor on a free joint: position and unit quaternion, body-frame speeds (no
+    Euler-angle singularity; linearized at run time, in the tangent space)."""
+    md = Model(name, "quadrotor on a free joint: four rotor thrusts and their drag torques")
+    P = md.parameter
+    m = P("m", 1.2, "kg", "mass", "positive")
+    l = P("l", 0.2, "m", "arm length (mass centre to rotor axis)", "positive")
+    Ixx = P("Ixx", 0.012, "kg m^2", "moment of inertia about B.x", "positive")
+    Iyy = P("Iyy", 0.012, "kg m^2", "moment of inertia about B.y", "positive")
+    Izz = P("Izz", 0.022, "kg m^2", "moment of inertia about B.z", "positive")
+    k_tau = P("k_tau", 0.016, "m", "rotor drag torque per unit thrust", "positive")
+    g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
+    N, _ = md.inertial_frame("N")
+    B, G = md.free("base", "body")  # the origin at the mass centre
+    md.body("body", G, B, m, ixx=Ixx, iyy=Iyy, izz=Izz)
+    md.gravity(-g * N.z)
+    thrusts = md.input("T1 T2 T3 T4", units="N N N N")
+    for Ti, arm, s in zip(thrusts, (B.x, B.y, -B.x, -B.y), SPIN):
+        md.force(G.locatenew(f"R{len(md.loads)}", l * arm), Ti * B.z, "body")
+        md.torque(-s * k_tau * Ti * B.z, "body")
+    return md

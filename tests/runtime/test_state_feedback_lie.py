@@ -1,0 +1,79 @@
+"""State feedback on a model with a quaternion: the quadrotor on a free joint.
+
+The linearization is in the tangent space (12 states for 13 coordinates and speeds), checked
+against its closed form at hover and against the nonlinear flow (perturbed through ``integrate``,
+measured through ``difference``); the compiled LQR loop brings the quadrotor back from an offset
+and a tilt with its quaternion unit, and equals the Python loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import runtime
+from derive.emit import write
+from derive.pipeline import derive
+from runtime.plant import ConstrainedPlant
+from runtime.state_feedback import FeedbackRun, StateFeedbackLoop, error_names, linearize, lqr
+from runtime.trim import trim
+from tests.models import quadrotor
+
+HOVER = {"base_x": 0.0, "base_y": 0.0, "base_z": 0.0, "base_qx": 0.0, "base_qy": 0.0, "base_qz": 0.0, "base_qw": 1.0,
+         **{f"base_{c}": 0.0 for c in ("vx", "vy", "vz", "wx", "wy", "wz")}}
+
+
+@pytest.fixture(scope="module")
+def quad(tmp_path_factory):
+    root = tmp_path_factory.mktemp("quad_free")
+    write(derive(quadrotor.build_free(), samples=8), root)
+    model = runtime.load("quadrotor_free", root=root)
+    return model, trim(model, HOVER)
+
+
+def test_hover_and_its_tangent_linearization_in_closed_form(quad):
+    model, point = quad
+    np.testing.assert_allclose(point.u, 1.2 * 9.81 / 4, rtol=1e-12)
+    assert error_names(model)[:6] == [f"delta_base_{c}" for c in ("vx", "vy", "vz", "wx", "wy", "wz")]
+    F, G = linearize(model, point)
+    assert F.shape == (12, 12) and G.shape == (12, 4)
+    want = np.zeros((12, 12))
+    want[:6, 6:] = np.eye(6)  # the tangent coordinates' rates are the speeds
+    want[6, 4], want[7, 3] = 9.81, -9.81  # a tilt turns gravity into the body's x and y
+    np.testing.assert_allclose(F, want, atol=1e-12)
+    l, k = 0.2, 0.016
+    np.testing.assert_allclose(G[8], np.full(4, 1 / 1.2), rtol=1e-12)  # thrust along body z
+    np.testing.assert_allclose(G[9], [0, l / 0.012, 0, -l / 0.012], atol=1e-12)  # roll from rotors 2 and 4
+    np.testing.assert_allclose(G[11], -np.array(quadrotor.SPIN) * k / 0.022, atol=1e-12)
+
+
+def test_the_linearization_is_the_flow_of_small_perturbations(quad):
+    """error(flow(perturb(z0, eps e)), z0) / eps = expm(F t) e + O(eps): an independent route."""
+    model, point = quad
+    pl = ConstrainedPlant(model)
+    F, _ = linearize(model, point)
+    z0, tau, eps = point.state(model), 0.2, 1e-6
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        e = rng.normal(size=12)
+        z1 = pl.rollout(pl.perturb(z0, eps * e), point.u[None, :], Ts=tau, substeps=40)["z"][-1]
+        np.testing.assert_allclose(pl.error(z1, z0) / eps, expm(F * tau) @ e, rtol=0, atol=1e-5 * np.linalg.norm(e))
+
+
+def test_lqr_brings_it_back_with_unit_quaternions(quad):
+    model, point = quad
+    design = lqr(model, point, Q=np.r_[np.full(6, 10.0), np.ones(6)], R=np.full(4, 0.1), Ts=0.01)
+    assert design.K.shape == (4, 12) and np.all(np.abs(design.poles) < 1)
+    pl = ConstrainedPlant(model)
+    tilt = np.r_[0.3, -0.2, 0.1, np.deg2rad(10), 0.0, 0.0, np.zeros(6)]
+    z0 = pl.perturb(design.z0, tilt)
+    loop = StateFeedbackLoop(model, backend="sx")
+    ref = np.r_[design.z0, design.u0]
+    runs = [FeedbackRun(theta=design.K), FeedbackRun(theta=design.K, sigma=1e-3, seed=1, latency_steps=1)]
+    res = loop.simulate(z0, ref, runs, Ts=0.01, steps=400, trace=True)
+    for r in range(2):
+        assert np.linalg.norm(pl.error(res.final[r], design.z0)) < 0.02
+        assert np.max(np.abs(np.linalg.norm(res.trace["z"][r, :, 3:7], axis=1) - 1)) < 1e-12
+    py = loop.simulate_python(z0, ref, runs[1], Ts=0.01, steps=400)
+    np.testing.assert_allclose(py.x, res.trace["z"][1], rtol=0, atol=1e-10)
