@@ -1,7 +1,7 @@
 """The quadrotor-hover page's example (docs/examples/quadrotor/) runs, with fewer runs and a shorter horizon.
 
 The model file is derived from its own folder as a user's would be; the script's functions run on
-it. Checked: the hover thrusts against the closed form ``(m + m_L + m_j) g / 4``, the LQR's
+it. Checked: the hover thrusts against the closed form ``(m + m_L) g / 4``, the LQR's
 nominal run back at hover, the limited runs inside the thrust range (and on it for a while),
 the MPC inside its bounds and back at hover.
 """
@@ -41,7 +41,7 @@ def example(tmp_path_factory):
 def test_hover_lqr_and_mpc(example):
     model, hover = example
     point = hover.hover(model)
-    mass = sum(model.param(k) for k in ("m", "m_L", "m_j"))
+    mass = sum(model.param(k) for k in ("m", "m_L"))
     np.testing.assert_allclose(point.u, np.full(4, mass * model.param("g") / 4), rtol=1e-12)
     np.testing.assert_allclose(model.nominal_input(), point.u, rtol=1e-12)
     design, loop, res = hover.lqr_runs(model, point, runs=6, steps=250, backend="sx")

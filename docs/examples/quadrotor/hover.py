@@ -77,8 +77,8 @@ def mpc_run(model: runtime.GeneratedModel, point: runtime.TrimResult, loop: Stat
 def main(folder: str = "build/quadrotor_slung") -> None:
     model = runtime.load(folder)
     point = hover(model)
-    mass = sum(model.param(k) for k in ("m", "m_L", "m_j"))
-    print(f"hover thrusts {point.u} N; (m + m_L + m_j) g / 4 = {mass * model.param('g') / 4:.6f} N")
+    mass = sum(model.param(k) for k in ("m", "m_L"))
+    print(f"hover thrusts {point.u} N; (m + m_L) g / 4 = {mass * model.param('g') / 4:.6f} N")
     design, loop, res = lqr_runs(model, point)
     print(f"LQR: {len(res.final)} runs of {res.trace['t'][-1]:.0f} s in {res.seconds:.2f} s; "
           f"final |x| at most {np.abs(res.final[:, 0]).max():.2e} m, "

@@ -9,9 +9,9 @@ at its end, a distance ell from H.
 Rotors 1-4 sit at l from G on B.x, B.y, -B.x, -B.y; rotor i pushes with T_i along B.z, and its
 drag turns the body by -s_i k_tau T_i about B.z with spins s = (+1, -1, +1, -1).
 
-The two swing joints are revolute joints in series, so a short link sits between them. Bodies
-must have mass, so that link has a small one (m_j, at H, 1 % of the load): the hover thrust
-carries it too. A spherical joint will replace the pair.
+The two swing joints are revolute joints in series (a universal joint) with a massless cross
+between them. A spherical joint would not do for a point mass: the spin about the cable would
+carry no inertia and the mass matrix would be singular.
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ def build() -> Model:
     h = P("h", 0.05, "m", "cable attachment H below the mass centre", "nonnegative")
     ell = P("ell", 0.6, "m", "cable length", "positive")
     m_L = P("m_L", 0.3, "kg", "load mass", "positive")
-    m_j = P("m_j", 0.003, "kg", "mass of the link between the two swing joints (small, see above)", "positive")
     g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
 
     x, y, z, psi, theta, phi, alpha, beta = md.coordinates(
@@ -47,7 +46,7 @@ def build() -> Model:
 
     H = G.locatenew("H", -h * B.z)
     J = md.revolute("swing_x", "body", "joint_link", B, H, B.x, alpha, actuated=False)
-    md.body("joint_link", H, J, m_j)
+    md.body("joint_link", H, J, 0)  # the massless cross of the universal joint
     C = md.revolute("swing_y", "joint_link", "load", J, H, J.y, beta, actuated=False)
     md.body("load", H.locatenew("L", -ell * C.z), C, m_L)
 
