@@ -53,7 +53,7 @@ from runtime.closed_loop import ClosedLoopRun, CompiledStep, batch_function, del
 from runtime.control import dlqr
 from runtime.lti import c2d
 from runtime.model import GeneratedModel, ParamsLike
-from runtime.plant import ConstrainedPlant
+from runtime.plant import ConstrainedPlant, reduced_rates
 from runtime.trim import TrimResult
 from runtime.validation import as_bound, as_gain, as_matrix, as_samples, as_vector
 from runtime.validation import period as check_period
@@ -77,19 +77,34 @@ def error_names(model: GeneratedModel) -> list[str]:
     return ConstrainedPlant(model).tangent_names()
 
 
-def plant_dynamics(model: GeneratedModel, p: ParamsLike = None) -> ca.Function:
-    """``(z, u) -> dz/dt`` of the plant state ``z = [q; nu]``, parameters bound (SX).
+def plant_dynamics(model: GeneratedModel, p: ParamsLike = None, about: ArrayLike | None = None) -> ca.Function:
+    """``(x, u) -> dx/dt`` of the plant state, parameters bound (SX): the continuous dynamics an
+    :class:`runtime.mpc.LTVMPC` takes (``MPCSettings.discretization`` ``"zoh"`` or ``"rk4"``).
 
-    The continuous dynamics an :class:`runtime.mpc.LTVMPC` takes (``MPCSettings.discretization``
-    ``"zoh"`` or ``"rk4"``) for any generated model with plain coordinates.
+    For plain coordinates ``x = z = [q; nu]``. With quaternion coordinates the MPC's state must be a
+    vector: ``x = error(z, about)`` (``n_e`` entries), the coordinates of the chart
+    ``q = integrate(q_about, x_q)`` centred at ``about`` (a plant state, e.g. the reference), whose
+    rates are exact there (``x_q' = J^+ q'``, ``J = d integrate / d x_q`` of full column rank for
+    rotations below pi): call the MPC with ``pl.error(z, about)`` and a reference in the same chart.
     """
     pl = ConstrainedPlant(model)
-    if pl.n_e != pl.n_z:
+    pv = ca.DM(model.param_vector(p))
+    if pl.n_e == pl.n_z:
+        z, u = ca.SX.sym("z", pl.n_z), ca.SX.sym("u", pl.n_u)
+        return ca.Function(f"{model.name}_dynamics", [z, u], [pl.rhs(z, u, pv)], ["x", "u"], ["x_dot"])
+    if about is None:
         raise ValueError(f"plant_dynamics({model.name}): the model has quaternion coordinates "
-                         f"({[g['joint'] for g in model.manifest['configuration']]}), and the MPC's state is a "
-                         "vector; use the tangent-space linearization (linearize) and the state-feedback loop")
-    z, u = ca.SX.sym("z", pl.n_z), ca.SX.sym("u", pl.n_u)
-    return ca.Function(f"{model.name}_dynamics", [z, u], [pl.rhs(z, u, ca.DM(model.param_vector(p)))],
+                         f"({[g['joint'] for g in model.manifest['configuration']]}); the MPC's state is the "
+                         "chart's tangent vector error(z, about): give about= (the reference state)")
+    z0 = as_vector("plant_dynamics: about", about, pl.n_z)
+    e, u = ca.SX.sym("e", pl.n_e), ca.SX.sym("u", pl.n_u)
+    z = pl.perturb(ca.DM(z0), e)
+    q = z[:pl.n_q]
+    rate, qd = reduced_rates(model.function("forward_dynamics").sx, pl._A, z, u, pv, pl.independent, pl.dependent)
+    J = ca.jacobian(q, e[:pl.n_v])
+    q_dot = model.function("configuration_rates").sx(q, qd)
+    chart_rate = ca.solve(J.T @ J, J.T @ q_dot)
+    return ca.Function(f"{model.name}_chart_dynamics", [e, u], [ca.vertcat(chart_rate, rate[pl.n_v:])],
                        ["x", "u"], ["x_dot"])
 
 

@@ -77,3 +77,36 @@ def test_lqr_brings_it_back_with_unit_quaternions(quad):
         assert np.max(np.abs(np.linalg.norm(res.trace["z"][r, :, 3:7], axis=1) - 1)) < 1e-12
     py = loop.simulate_python(z0, ref, runs[1], Ts=0.01, steps=400)
     np.testing.assert_allclose(py.x, res.trace["z"][1], rtol=0, atol=1e-10)
+
+
+def test_mpc_in_the_chart_equals_lqr(quad):
+    """The MPC on the chart about hover (x = difference-based error): while no bound is active its
+    law is the tangent-space LQR's (same linear model, DARE terminal weight); the difference is
+    OSQP's tolerance. Its chart dynamics are exact: they equal the flow's through integrate."""
+    from runtime.mpc import LTVMPC, MPCSettings
+    from runtime.state_feedback import plant_dynamics
+
+    model, point = quad
+    pl = ConstrainedPlant(model)
+    design = lqr(model, point, Q=np.r_[np.full(6, 10.0), np.ones(6)], R=np.full(4, 0.1), Ts=0.01)
+    f = plant_dynamics(model, about=design.z0)
+    rng = np.random.default_rng(5)
+    e, u = rng.normal(size=12) * 0.3, design.u0 + rng.normal(size=4)
+    z = pl.perturb(design.z0, e)
+
+    def slope(h):  # d/dt error(flow(perturb(z0, e)), z0) by a forward difference, error O(h)
+        return (pl.error(pl.rollout(z, u[None, :], Ts=h, substeps=1)["z"][-1], design.z0) - e) / h
+    h = 1e-4
+    richardson = 2 * slope(h / 2) - slope(h)  # error O(h^2)
+    np.testing.assert_allclose(np.asarray(f(e, u)).ravel(), richardson, rtol=0, atol=1e-6)
+    settings = MPCSettings(horizon=20, Ts=0.01, Q=np.diag(np.r_[np.full(6, 10.0), np.ones(6)]), R=np.diag(np.full(4, 0.1)),
+                           linearize_about="reference", eps_abs=1e-9, eps_rel=1e-9, check_termination=25)
+    mpc = LTVMPC(f, settings)
+    loop = StateFeedbackLoop(model, backend="sx")
+    ref = np.r_[design.z0, design.u0]
+    z0 = pl.perturb(design.z0, np.r_[0.05, -0.03, 0.02, 0.05, 0.0, 0.0, np.zeros(6)])
+    zero = np.zeros(12)
+    run = loop.simulate_python(z0, ref, FeedbackRun(design.K), Ts=0.01, steps=60,
+                               controller=lambda k, zm: mpc.step(pl.error(zm, design.z0), zero, design.u0))
+    lqr_run = loop.simulate(z0, ref, [FeedbackRun(design.K)], Ts=0.01, steps=60, trace=True)
+    np.testing.assert_allclose(run.u, lqr_run.trace["u"][0], atol=1e-6)
