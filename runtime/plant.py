@@ -304,6 +304,19 @@ class ConstrainedPlant:
         assert self._bracket is not None
         return ca.vertcat(qd + self._bracket(e[:self.n_v], qd) / 2, rate[self.n_v:])
 
+    def chart_rates(self, z0: Symbolic, e: Symbolic, u: Symbolic, p: Symbolic) -> Symbolic:
+        """``de/dt`` of the chart ``z = perturb(z0, e)``, exact at any ``e`` (not only at 0):
+        ``e_q' = J^+ q'`` with ``J = d integrate(q0, e_q) / d e_q`` (full column rank for rotations
+        below pi) and ``q'`` the kinematic map of the speeds (symbolic ``e``)."""
+        z = self.perturb(z0, e)
+        rate, qd = reduced_rates(self._fd, self._A, z, u, p, self.independent, self.dependent)
+        if not self._group:
+            return rate
+        q = z[:self.n_q]
+        J = ca.jacobian(q, e[:self.n_v])
+        q_dot = self.model.function("configuration_rates").sx(q, qd)
+        return ca.vertcat(ca.solve(J.T @ J, J.T @ q_dot), rate[self.n_v:])
+
     def tangent_names(self) -> list[str]:
         """Names of the tangent coordinates ``[q_e; nu]``: a plain coordinate's own, ``delta_<speed>``
         for a joint's quaternion block, then the independent speeds."""

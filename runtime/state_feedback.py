@@ -53,7 +53,7 @@ from runtime.closed_loop import ClosedLoopRun, CompiledStep, batch_function, del
 from runtime.control import dlqr
 from runtime.lti import c2d
 from runtime.model import GeneratedModel, ParamsLike
-from runtime.plant import ConstrainedPlant, reduced_rates
+from runtime.plant import ConstrainedPlant
 from runtime.trim import TrimResult
 from runtime.validation import as_bound, as_gain, as_matrix, as_samples, as_vector
 from runtime.validation import period as check_period
@@ -98,13 +98,7 @@ def plant_dynamics(model: GeneratedModel, p: ParamsLike = None, about: ArrayLike
                          "chart's tangent vector error(z, about): give about= (the reference state)")
     z0 = as_vector("plant_dynamics: about", about, pl.n_z)
     e, u = ca.SX.sym("e", pl.n_e), ca.SX.sym("u", pl.n_u)
-    z = pl.perturb(ca.DM(z0), e)
-    q = z[:pl.n_q]
-    rate, qd = reduced_rates(model.function("forward_dynamics").sx, pl._A, z, u, pv, pl.independent, pl.dependent)
-    J = ca.jacobian(q, e[:pl.n_v])
-    q_dot = model.function("configuration_rates").sx(q, qd)
-    chart_rate = ca.solve(J.T @ J, J.T @ q_dot)
-    return ca.Function(f"{model.name}_chart_dynamics", [e, u], [ca.vertcat(chart_rate, rate[pl.n_v:])],
+    return ca.Function(f"{model.name}_chart_dynamics", [e, u], [pl.chart_rates(ca.DM(z0), e, u, pv)],
                        ["x", "u"], ["x_dot"])
 
 
