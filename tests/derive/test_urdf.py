@@ -171,6 +171,18 @@ def test_cli_derives_a_urdf_into_a_folder(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "runtime", "derive", str(tmp_path / "missing.urdf")],
                          capture_output=True, text=True, cwd=REPO)
     assert bad.returncode != 0 and "no URDF file" in bad.stderr
+    flat = subprocess.run([sys.executable, "-m", "runtime", "derive", str(path), "--name", "flying", "--floating",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=REPO)
+    assert flat.returncode != 0 and "mass matrix is singular" in flat.stderr  # a floating base without mass
+    path.write_text(TINY.replace('<link name="base"/>', '<link name="base"><inertial><mass value="2.0"/>'
+                                 '<inertia ixx="0.02" ixy="0" ixz="0" iyy="0.03" iyz="0" izz="0.04"/></inertial></link>'))
+    fly = subprocess.run([sys.executable, "-m", "runtime", "derive", str(path), "--name", "flying", "--floating",
+                          "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=REPO)
+    assert fly.returncode == 0, fly.stderr
+    man = json.loads((tmp_path / "out" / "flying" / "manifest.json").read_text())
+    assert man["coordinates"][:7] == [f"root_joint_{c}" for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    assert man["speeds"][:6] == [f"root_joint_{c}" for c in ("vx", "vy", "vz", "wx", "wy", "wz")]
+    assert man["inputs"]["torque"] == ["tau_shoulder", "tau_slide", "tau_wrist"]  # the free flyer is unactuated
 
 
 SIBLINGS = """<robot name="fork">
