@@ -67,32 +67,19 @@ check-generated: $(STAMP)   ## regenerate into a temp folder and compare byte fo
 	@for m in $(SOURCES); do diff -r $(GENERATED)/$$m $(TMPGEN)/$$m -x 'lib*' -x '*.o' -x '__pycache__' -x 'timings.json' || { echo "$(GENERATED)/$$m is not current: run make models"; rm -rf $(TMPGEN); exit 1; }; done
 	@rm -rf $(TMPGEN); echo "generated/ is current"
 
-# make lib: every generated C file (one per function) into its object beside it, linked into
-# generated/<m>/lib<m>.so and stamped with the sha256sum of the C sources it was built from (the runtime
-# compares the stamp with the manifest). Make rebuilds only the objects whose C changed (regeneration keeps
-# the modification time of a file whose bytes did not change); the sub-make runs -j$(LIB_JOBS) unless
-# make was given -j.
+# make lib: `eomc build` (runtime/build.py) on every model of $(GENERATED): each generated C file (one per
+# function) into its object beside it, in parallel, only those whose object is older than its C (regeneration
+# keeps the modification time of a file whose bytes did not change), linked into $(GENERATED)/<m>/lib<m>.so
+# and stamped with the sha256sum of the C sources it was built from (the runtime compares the stamp with the
+# manifest). `make -n lib` prints the compiler commands it would run.
 LIB_CC     ?= gcc
 LIB_CFLAGS ?= -O3 -fPIC -Wall
 LIB_JOBS   ?= $(shell nproc 2>/dev/null || echo 2)
-LIBS := $(foreach m,$(MODELS),$(GENERATED)/$(m)/lib$(m).so)
+DRY_RUN    := $(if $(findstring n,$(firstword -$(MAKEFLAGS))),--dry-run)
 
-lib:   ## compile each model's generated C into a shared library the runtime picks up
-	@$(MAKE) --no-print-directory $(if $(filter -j%,$(MAKEFLAGS)),,-j$(LIB_JOBS)) $(LIBS:=.sha256)
-
-$(foreach m,$(MODELS),$(eval $(GENERATED)/$(m)/lib$(m).so: $(patsubst %.c,%.o,$(wildcard $(GENERATED)/$(m)/*.c))))
-
-$(GENERATED)/%.o: $(GENERATED)/%.c
-	$(LIB_CC) $(LIB_CFLAGS) -c -o $@ $<
-
-$(LIBS):
-	@rm -f $@.sha256
-	@echo "link $@ ($(words $^) objects)"
-	@$(LIB_CC) -shared -o $@.tmp $^ -lm && mv -f $@.tmp $@
-
-%.so.sha256: %.so
-	@cd $(@D) && sha256sum $(notdir $(sort $(wildcard $(@D)/*.c))) > $(@F).tmp && mv -f $(@F).tmp $(@F)
-	@echo "built $<"
+lib:   ## compile each model's generated C into a shared library the runtime picks up (eomc build)
+	+@$(if $(MODELS),$(PY) -m runtime build $(DRY_RUN) --jobs $(LIB_JOBS) --cc '$(LIB_CC)' --cflags '$(LIB_CFLAGS)' \
+	  $(addprefix $(GENERATED)/,$(MODELS)),echo "no generated models in $(GENERATED)")
 
 clean-lib:
 	rm -f $(GENERATED)/*/lib*.so $(GENERATED)/*/lib*.so.tmp $(GENERATED)/*/lib*.so.sha256 $(GENERATED)/*/*.o

@@ -283,21 +283,34 @@ def _output_functions(d: Derivation, sig, add) -> None:
 
 
 # ---------------------------------------------------------------------------------------
-def source_hashes(model_name: str, model_file: Path | None = None) -> dict:
-    """Hashes of the model file and of the derive/ core (every .py outside derive/models/).
-
-    Other models' files are left out, so adding a model does not make the others stale.
-    ``model_file`` is the description's own file when it is not ``derive/models/<name>.py`` (a URDF).
-    """
-    src = model_file if model_file is not None else DERIVE_DIR / "models" / f"{model_name}.py"
-    model_src = src.read_bytes() if src.exists() else b""  # a model built in code (tests) has no file
+def derive_hash() -> str:
+    """Hash of the derive/ core: every .py outside derive/models/ (other models' files are left out,
+    so adding a model does not make the others stale)."""
     h = hashlib.sha256()
     for f in sorted(DERIVE_DIR.rglob("*.py")):
         rel = f.relative_to(DERIVE_DIR).as_posix()
         if not rel.startswith("models/"):
             h.update(rel.encode())
             h.update(f.read_bytes())
-    return {"model_sha256": hashlib.sha256(model_src).hexdigest(), "derive_sha256": h.hexdigest()}
+    return h.hexdigest()
+
+
+def source_hashes(md, folder: Path) -> dict:
+    """What ``folder`` (the model's generated folder) was made from, for the runtime's staleness check.
+
+    ``model_sha256`` is the hash of the model file (of nothing for a model built in code),
+    ``files`` the hashes of it and of the helper modules it imported from its folder, by path
+    relative to that folder, and ``model_file`` the model file's path relative to ``folder``
+    (None for the models of derive/models/, which are found there by name).
+    """
+    src = md.source_file if md.source_file is not None else DERIVE_DIR / "models" / f"{md.name}.py"
+    files = md.source_files or ({src.name: src} if src.exists() else {})
+    shipped = src.resolve().parent == (DERIVE_DIR / "models").resolve()
+    return {"model_sha256": hashlib.sha256(src.read_bytes() if src.exists() else b"").hexdigest(),
+            "derive_sha256": derive_hash(),
+            "model_file": None if shipped or not src.exists() else
+            Path(os.path.relpath(src.resolve(), folder.resolve())).as_posix(),
+            "files": {rel: hashlib.sha256(Path(f).read_bytes()).hexdigest() for rel, f in sorted(files.items())}}
 
 
 def _linearization_entry(md, mode: str, lin) -> dict:
@@ -324,7 +337,8 @@ def _residual_bound(r: float) -> str:
     return f"1e{math.ceil(math.log10(r))}"
 
 
-def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> dict:
+def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str], folder: Path) -> dict:
+    """The manifest of ``d`` emitted into ``folder`` (the model's final folder, not the staging one)."""
     md = d.model
 
     def sig(f, i, out):
@@ -338,6 +352,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
         "manifest_version": MANIFEST_VERSION,
         "model": md.name,
         "doc": md.doc,
+        "options": md.options,  # the keyword options build() was called with
         "coordinates": [str(c.func) for c in md.q],
         "independent_speeds": [str(v.args[0].func) + "_d" for v in md.independent_speeds],
         "inputs": {mode: [str(s) for s in e.inputs] for (meth, mode), e in sorted(d.equations.items())
@@ -368,7 +383,7 @@ def manifest(d: Derivation, funcs: list[Emitted], c_sources: dict[str, str]) -> 
                        for r in d.residuals],
         "c_header": f"{md.name}.h",
         "c_sources": c_sources,  # what lib<model>.so is built from (`make lib` stamps it with these hashes)
-        "sources": source_hashes(md.name, md.source_file),
+        "sources": source_hashes(md, folder),
         "versions": {"casadi": ca.__version__, "sympy": sp.__version__},  # type: ignore[attr-defined]
     }
 
@@ -406,7 +421,7 @@ def _write_locked(d: Derivation, out_root: Path, name: str) -> Path:
         for e in funcs:
             e.function.save(str(stage / f"{e.function.name()}.casadi"))
         c_sources = codegen.write_c([e.function for e in funcs], name, stage)
-        man = manifest(d, funcs, c_sources)
+        man = manifest(d, funcs, c_sources, out_root / name)
         man["files"] = {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(stage.iterdir())}
         (stage / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=False) + "\n")
         d.timings["emission: files and C code"] = time.perf_counter() - t0

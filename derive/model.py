@@ -281,7 +281,9 @@ class Model:
         self.voltage_limit: sp.Symbol | None = None
         self.crosscheck_parameters: list[dict] = []
         self.joint_info: dict[str, dict] = {}  # joint -> type, limits, effort and velocity bounds (URDF)
-        self.source_file: Path | None = None  # the file the description was read from, when not derive/models/
+        self.source_file: Path | None = None  # the file the description was read from (model file or URDF)
+        self.source_files: dict[str, Path] = {}  # it and the helper modules it imported, by path relative to its folder
+        self.options: dict[str, Any] = {}  # the keyword options build() was called with (defaults filled in)
 
     # ---- declaration helpers -------------------------------------------------------
     def parameter(self, name: str, default: float, unit: str, doc: str, domain: DomainLike = "real") -> sp.Symbol:

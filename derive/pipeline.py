@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import inspect
+import json
+import os
+import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,7 +20,7 @@ from .equations import MODES, Equations, has_mode
 from .linearize import LinearModel, linearize
 from .model import Model, ModelError
 
-MODELS_DIR = Path(__file__).parent / "models"
+MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
 @dataclass
@@ -37,12 +43,119 @@ def available_models() -> list[str]:
     return sorted(p.stem for p in MODELS_DIR.glob("*.py") if not p.stem.startswith("_"))
 
 
-def load_model(name: str) -> Model:
-    """Import ``derive/models/<name>.py`` and build its description (:func:`derive` validates it)."""
-    if name not in available_models():
-        raise ModelError(f"no model {name!r} in {MODELS_DIR} (have: {', '.join(available_models())})")
-    module = importlib.import_module(f"derive.models.{name}")
-    return module.build()
+def load_model(name: str | Path, options: Mapping[str, Any] | None = None) -> Model:
+    """Build the description of a shipped model (``derive/models/<name>.py``) or of a model file.
+
+    Parameters
+    ----------
+    name : str or Path
+        A shipped model's name, or the path of a model file (``.py``) anywhere: its ``build()``
+        returns the :class:`~derive.model.Model`. The file may import modules from its own
+        folder (they are imported afresh, and hashed into the manifest with it).
+    options : mapping, optional
+        Keyword options of ``build()`` (its parameters with defaults); the ones left out take
+        their defaults, and all of them are recorded in the model (``model.options``).
+
+    Raises
+    ------
+    ModelError
+        No such model or file, or an option ``build()`` does not accept (the message lists the
+        ones it does).
+    """
+    path = model_file(name)
+    if path is None:
+        raise ModelError(f"no model {str(name)!r} in {MODELS_DIR} (have: {', '.join(available_models())})")
+    options = dict(options or {})
+    folder = path.parent
+    _forget_modules_in(folder)  # the helpers of the model's folder are read afresh (and hashed below)
+    before = set(sys.modules)
+    if folder == MODELS_DIR:
+        module = importlib.import_module(f"derive.models.{path.stem}")
+        build, kwargs = _build_options(module, path, options)
+        md = build(**kwargs)
+    else:
+        sys.path.insert(0, str(folder))
+        try:
+            spec = importlib.util.spec_from_file_location(f"_eomc_model_{path.stem}", path)
+            assert spec is not None and spec.loader is not None
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            build, kwargs = _build_options(module, path, options)
+            md = build(**kwargs)
+        finally:
+            sys.path.remove(str(folder))
+    if not isinstance(md, Model):
+        raise ModelError(f"{path}: build() returned {type(md).__name__}, not a derive.model.Model")
+    md.source_file = path
+    md.options = kwargs
+    md.source_files = {path.name: path, **_imported_from(folder, set(sys.modules) - before, path)}
+    return md
+
+
+def model_file(name: str | Path) -> Path | None:
+    """The file of a shipped model name or of a model path (``.py``, resolved); None if there is none."""
+    text = str(name)
+    if isinstance(name, Path) or text.endswith(".py") or "/" in text or os.sep in text:
+        path = Path(name).expanduser().resolve()
+        return path if path.is_file() else None
+    return MODELS_DIR / f"{text}.py" if text in available_models() else None
+
+
+def _build_options(module, path: Path, options: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """``module.build`` and its keyword arguments: the given options with the defaults filled in."""
+    build = getattr(module, "build", None)
+    if not callable(build):
+        raise ModelError(f"{path}: no function build() returning the model description")
+    params = inspect.signature(build).parameters
+    accepted = {n: p for n, p in params.items()
+                if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    listing = ", ".join(f"{n}={p.default!r}" if p.default is not p.empty else n for n, p in accepted.items())
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ModelError(f"{path}: build() has no option {', '.join(map(repr, unknown))}; "
+                         f"its options: {listing or 'none'}")
+    missing = [n for n, p in accepted.items() if p.default is p.empty and n not in options]
+    if missing:
+        raise ModelError(f"{path}: build() needs the option {', '.join(map(repr, missing))} "
+                         f"(give --set {missing[0]}=VALUE); its options: {listing}")
+    kwargs = {n: options[n] if n in options else p.default for n, p in accepted.items()}
+    for n, v in kwargs.items():
+        try:
+            json.dumps(v)
+        except TypeError:
+            raise ModelError(f"{path}: option {n} = {v!r} is not recorded in a manifest (use numbers, strings, "
+                             "booleans, None, lists, tuples or dicts of them)") from None
+    return build, kwargs
+
+
+def _forget_modules_in(folder: Path) -> None:
+    """Drop the modules imported from ``folder`` so the next import reads their files again."""
+    for key, mod in list(sys.modules.items()):
+        f = getattr(mod, "__file__", None)
+        if f and _is_helper(Path(f), folder):
+            del sys.modules[key]
+
+
+def _imported_from(folder: Path, names: set[str], model: Path) -> dict[str, Path]:
+    """The model's helper modules: those of ``names`` whose files lie in ``folder`` (or below it),
+    by path relative to it; eomc's own packages and the Python installation are not helpers."""
+    out = {}
+    for key in names:
+        f = getattr(sys.modules.get(key), "__file__", None)
+        if f and _is_helper(Path(f), folder) and Path(f).resolve() != model:
+            path = Path(f).resolve()
+            out[path.relative_to(folder).as_posix()] = path
+    return dict(sorted(out.items()))
+
+
+def _is_helper(path: Path, folder: Path) -> bool:
+    """A Python file in ``folder`` or below it, other than the folder's package ``__init__.py``, and
+    not in eomc's own packages or the Python installation (unless the model lives there)."""
+    path = path.resolve()
+    here = Path(__file__).resolve().parent
+    outside = [Path(p).resolve() for p in {sys.prefix, sys.base_prefix, sys.exec_prefix}] + [here, here.parent / "runtime"]
+    return (path.suffix == ".py" and path.is_relative_to(folder) and path != folder / "__init__.py"
+            and not any(path.is_relative_to(o) and not folder.is_relative_to(o) for o in outside))
 
 
 def derive(model: Model, samples: int = 24) -> Derivation:
@@ -107,4 +220,4 @@ def _mass_functions(lag: Equations, signals: spatial.Signals):
     return (lambda q, p: fm(q, p).full()), (lambda q, qd, p: fe(q, qd, p).full())
 
 
-__all__ = ["Derivation", "derive", "load_model", "available_models", "LinearModel"]
+__all__ = ["Derivation", "derive", "load_model", "model_file", "available_models", "LinearModel"]

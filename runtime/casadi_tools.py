@@ -27,7 +27,6 @@ import functools
 import hashlib
 import os
 import shutil
-import subprocess
 import tempfile
 import time
 import warnings
@@ -37,6 +36,8 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+
+from runtime.build import run_compiler
 
 __all__ = [
     "JIT_FLAGS",
@@ -280,13 +281,9 @@ def _build(source: str, lib: Path, flags: Sequence[str], compiler: str) -> None:
     if shutil.which(compiler) is None:
         raise RuntimeError(f"compile_c: C compiler {compiler!r} not found; use backend='sx'")
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        src, out = Path(tmp) / "f.c", Path(tmp) / lib.name
+        src = Path(tmp) / "f.c"
         src.write_text(source)
-        cmd = [compiler, *flags, "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"compile_c: {' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
-        os.replace(out, lib)
+        run_compiler([compiler, *flags, "-shared", "-fPIC", "-o", str(lib), str(src), "-lm"], "compile_c")
 
 
 # --------------------------------------------------------------------------- horizons

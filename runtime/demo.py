@@ -16,6 +16,8 @@ def summary(model: GeneratedModel) -> None:
     """Functions and signatures from the manifest, and the cross-check residuals."""
     man = model.manifest
     section(f"{model.name}: {man['doc']}")
+    if man.get("options"):
+        print("options: " + ", ".join(f"{k}={v!r}" for k, v in man["options"].items()))
     print(f"coordinates q = {man['coordinates']}, independent speeds {man['independent_speeds']}, "
           f"constraints {man['constraints']}")
     print("inputs: " + "; ".join(f"{k} {v}" for k, v in man["inputs"].items()))

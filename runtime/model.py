@@ -1,10 +1,11 @@
 """Load a generated model and call its functions from numpy, fast, without SymPy.
 
-``load(name)`` reads ``generated/<name>/manifest.json``, checks it (format version, CasADi
-version, file hashes, and staleness against ``derive/`` when the sources are present) and
+``load(name)`` reads ``generated/<name>/manifest.json`` (``load("gen/chain12")``: any generated
+folder), checks it (format version, CasADi version, file hashes, and staleness against
+``derive/``, the model file and the helper modules it imported, when they are present) and
 returns a :class:`GeneratedModel` whose methods are the generated functions::
 
-    model = runtime.load(name)                          # a folder of generated/
+    model = runtime.load(name)                          # a folder of generated/, or a folder's path
     qdd = model.forward_dynamics(q, qd, u)              # p omitted: defaults
     qdd = model.forward_dynamics(q, qd, u, {"m": 90.0})  # overrides by name
     F, G = model.linear_model()                          # several outputs: a tuple
@@ -12,7 +13,8 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
 
 Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
 skips CasADi's argument conversion (the bulk of a small call's cost). The compiled shared
-library (``make lib``) is used when present and built from the manifest's C sources.
+library (``eomc build FOLDER``, ``make lib`` for generated/) is used when present and built
+from the manifest's C sources.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import hashlib
 import importlib.util
 import json
 import math
+import os
+import shlex
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -43,8 +47,9 @@ def _generated_root() -> Path:
 
 GENERATED = _generated_root()
 DERIVE = Path(__file__).resolve().parent.parent / "derive"
+SOURCE_TREE = (DERIVE.parent / "Makefile").is_file() and (DERIVE.parent / "pyproject.toml").is_file()
 MANIFEST_VERSION = 1
-REGENERATE = "run `make models` to regenerate"
+REGENERATE = "run `make models` to regenerate"  # the shipped models of a source checkout
 
 
 class GeneratedModelError(RuntimeError):
@@ -90,25 +95,44 @@ def available_models(root: Path | str | None = None) -> list[str]:
     return sorted(m.parent.name for m in folder.glob("*/manifest.json"))
 
 
-def load(name: str, root: Path | str | None = None, backend: str = "auto", check_stale: bool = True) -> GeneratedModel:
-    """Load ``generated/<name>``.
+def load(name: str | Path, root: Path | str | None = None, backend: str = "auto",
+         check_stale: bool = True) -> GeneratedModel:
+    """Load a generated model: ``generated/<name>``, or the generated folder at a path.
 
     Parameters
     ----------
-    name : str
-        Model name (a folder of ``generated/``).
+    name : str or Path
+        A model name (a folder of ``root``), or the path of a generated folder (a ``Path``, or a
+        string with a ``/`` or starting with ``.``: ``"gen/chain12"``, ``"./mymodel"``).
     root : path, optional
-        Folder holding the generated models (default: the repository's ``generated/``).
+        Folder holding the generated models named by ``name`` (default: the repository's
+        ``generated/``); not with a path.
     backend : {'auto', 'lib', 'casadi'}
         'lib' requires the compiled shared library, 'casadi' uses the serialized functions,
         'auto' takes the library when it is present and current.
     check_stale : bool
-        Compare the manifest's derive/ hash with the sources, when they are present.
+        Compare the manifest's source hashes (derive/, the model file and its helper modules)
+        with the sources, when they are present.
     """
+    if is_folder_path(name):
+        if root is not None:
+            raise ValueError(f"load({str(name)!r}, root=...): give a generated folder's path or a name with root, "
+                             "not both")
+        folder = Path(name)
+        if not (folder / "manifest.json").exists():
+            raise UnknownModelError(f"no generated model at {folder} (no manifest.json); `eomc derive MODEL.py "
+                                    f"--out {_shown(folder.parent)}` writes {_shown(folder.parent)}/<name>/")
+        return GeneratedModel(folder, backend=backend, check_stale=check_stale)
     folder = Path(root) if root is not None else GENERATED
-    if not (folder / name / "manifest.json").exists():
-        raise UnknownModelError(unknown_model_message(name, folder))
-    return GeneratedModel(folder / name, backend=backend, check_stale=check_stale)
+    if not (folder / str(name) / "manifest.json").exists():
+        raise UnknownModelError(unknown_model_message(str(name), folder))
+    return GeneratedModel(folder / str(name), backend=backend, check_stale=check_stale)
+
+
+def is_folder_path(name: str | Path) -> bool:
+    """A ``Path``, or a string that reads as one (a separator, or a leading ``.``), not a model name."""
+    text = str(name)
+    return isinstance(name, Path) or "/" in text or os.sep in text or text.startswith(".")
 
 
 def unknown_model_message(name: str, root: Path | str | None = None) -> str:
@@ -119,7 +143,49 @@ def unknown_model_message(name: str, root: Path | str | None = None) -> str:
     msg = f"no generated model {name!r} in {folder}; models there: {', '.join(there) or 'none'}"
     if (DERIVE / "models" / f"{name}.py").exists() and folder.resolve() == GENERATED.resolve():
         msg += f" (derive/models/{name}.py exists: run `eomc derive {name}`)"
+    elif (Path(name) / "manifest.json").is_file():
+        msg += f" (the folder {name} holds a generated model: load('./{name}'))"
     return msg
+
+
+def regenerate_command(folder: Path, man: dict | None = None) -> str:
+    """What regenerates the generated model in ``folder``, as an instruction ("run `...` to regenerate").
+
+    ``man`` is its manifest, when it could be read: it records the model file and the options.
+    """
+    shipped = _shipped(folder)
+    if man is None:
+        return REGENERATE if shipped and SOURCE_TREE else \
+            f"regenerate it: `eomc derive MODEL.py --out {_shown(folder.parent)}`"
+    src, name = man["sources"], man["model"]
+    sets = "".join(f" --set {shlex.quote(f'{k}={v!r}')}" for k, v in man.get("options", {}).items())
+    out = "" if shipped else f" --out {_shown(folder.parent)}"
+    if src.get("model_file"):  # a model file anywhere
+        return f"run `eomc derive {_shown(folder / src['model_file'])}{sets}{out}` to regenerate"
+    if model_source_hash(name) is None:
+        return f"re-emit the model {name!r} the way it was made (no model file is recorded)"
+    return REGENERATE if shipped and SOURCE_TREE and not sets else \
+        f"run `eomc derive {name}{sets}{out}` to regenerate"
+
+
+def build_command(folder: Path) -> str:
+    """The command that compiles ``folder``'s C into the library the runtime checks."""
+    return "`make lib`" if _shipped(folder) and SOURCE_TREE else f"`eomc build {_shown(folder)}`"
+
+
+def _shipped(folder: Path) -> bool:
+    return folder.parent.resolve() == GENERATED.resolve()
+
+
+def _shown(path: Path) -> str:
+    """``path`` for a command line: relative to the working directory when inside it."""
+    path = Path(os.path.normpath(path.absolute()))
+    try:
+        rel = path.relative_to(Path.cwd())
+        text = rel.as_posix() if rel.parts else "."
+    except ValueError:
+        text = path.as_posix()
+    return shlex.quote(text)
 
 
 class GeneratedModel:
@@ -493,14 +559,15 @@ def _finite(a: np.ndarray, where: str) -> None:
 def _read_manifest(folder: Path) -> dict:
     path = folder / "manifest.json"
     if not path.exists():
-        raise GeneratedModelError(f"no generated model at {folder} (missing manifest.json); {REGENERATE}")
+        raise GeneratedModelError(f"no generated model at {folder} (missing manifest.json); "
+                                  f"{regenerate_command(folder)}")
     try:
         man = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise GeneratedModelError(f"{path} is not valid JSON ({exc}); {REGENERATE}") from None
+        raise GeneratedModelError(f"{path} is not valid JSON ({exc}); {regenerate_command(folder)}") from None
     if man.get("manifest_version") != MANIFEST_VERSION:
         raise GeneratedModelError(f"{path}: manifest version {man.get('manifest_version')} is not the supported "
-                                  f"{MANIFEST_VERSION}; {REGENERATE}")
+                                  f"{MANIFEST_VERSION}; {regenerate_command(folder)}")
     return man
 
 
@@ -509,22 +576,44 @@ def _verify(folder: Path, man: dict, check_stale: bool) -> None:
     installed = ca.__version__  # type: ignore[attr-defined]  # (missing from CasADi's stubs)
     if have != installed:
         raise GeneratedModelError(f"{folder.name}: generated with CasADi {have}, but CasADi {installed} "
-                                  f"is installed; {REGENERATE} (or install casadi=={have})")
+                                  f"is installed; {regenerate_command(folder, man)} (or install casadi=={have})")
     for fname, sha in man.get("files", {}).items():
         f = folder / fname
         if not f.exists():
-            raise GeneratedModelError(f"{folder.name}: file {fname} listed in the manifest is missing; {REGENERATE}")
+            raise GeneratedModelError(f"{folder.name}: file {fname} listed in the manifest is missing; "
+                                      f"{regenerate_command(folder, man)}")
         if hashlib.sha256(f.read_bytes()).hexdigest() != sha:
             raise GeneratedModelError(f"{folder.name}: {fname} does not match its manifest hash (edited by hand?); "
-                                      f"{REGENERATE}")
+                                      f"{regenerate_command(folder, man)}")
     for entry in man["functions"]:
         if not (folder / entry["file"]).exists():
-            raise GeneratedModelError(f"{folder.name}: missing {entry['file']}; {REGENERATE}")
-    if check_stale and DERIVE.is_dir() and folder.parent.resolve() == GENERATED.resolve():
-        if (derive_sources_hash() != man["sources"]["derive_sha256"]
-                or model_source_hash(man["model"]) not in (None, man["sources"]["model_sha256"])):
-            raise GeneratedModelError(f"{folder.name}: generated files are stale (derive/ changed since they were "
-                                      f"generated); {REGENERATE}, or load(..., check_stale=False)")
+            raise GeneratedModelError(f"{folder.name}: missing {entry['file']}; {regenerate_command(folder, man)}")
+    why = _stale_sources(folder, man) if check_stale and DERIVE.is_dir() else ""
+    if why:
+        raise GeneratedModelError(f"{folder.name}: generated files are stale ({why}); "
+                                  f"{regenerate_command(folder, man)}, or load(..., check_stale=False)")
+
+
+def _stale_sources(folder: Path, man: dict) -> str:
+    """Which recorded source changed since ``folder`` was generated ('' when none did, or when the
+    model file is not where the manifest says: moved away, or a model built in code)."""
+    src = man["sources"]
+    if derive_sources_hash() != src["derive_sha256"]:
+        return "derive/ changed since they were generated"
+    if src.get("model_file"):
+        model = folder / src["model_file"]
+    else:  # a shipped model, found by name (a manifest of an older derive records no "files")
+        model = DERIVE / "models" / f"{man['model']}.py"
+    files = src.get("files") or {model.name: src["model_sha256"]}
+    if not model.is_file():
+        return ""
+    for rel, sha in files.items():
+        f = model.parent / rel
+        if not f.is_file():
+            return f"{_shown(f)}, recorded in the manifest, is missing"
+        if hashlib.sha256(f.read_bytes()).hexdigest() != sha:
+            return f"{_shown(f)} changed since they were generated"
+    return ""
 
 
 def _choose_backend(folder: Path, man: dict, backend: str) -> str:
@@ -541,22 +630,24 @@ def _choose_backend(folder: Path, man: dict, backend: str) -> str:
 def _library_mismatch(folder: Path, man: dict) -> str:
     """Why ``lib<model>.so`` cannot stand in for the manifest's functions ('' when it can).
 
-    ``make lib`` stamps the library with the ``sha256sum`` of the C files it compiled; every C source
-    the manifest lists must be there with its hash, and nothing else.
+    ``eomc build`` (:mod:`runtime.build`) stamps the library with the ``sha256sum`` of the C files it
+    compiled; every C source the manifest lists must be there with its hash, and nothing else.
     """
     name = man["model"]
     lib, stamp = folder / f"lib{name}.so", folder / f"lib{name}.so.sha256"
+    build = build_command(folder)
     if "c_sources" not in man:
-        return "its manifest lists no C sources (written by an older derive); run `make models`, then `make lib`"
+        return (f"its manifest lists no C sources (written by an older derive); "
+                f"{regenerate_command(folder, man).removesuffix(' to regenerate')}, then {build}")
     if not lib.exists() or not stamp.exists():
-        return f"no compiled library lib{name}.so (with its stamp); run `make lib`"
+        return f"no compiled library lib{name}.so (with its stamp); run {build}"
     built = {f: sha for sha, _, f in (line.partition("  ") for line in stamp.read_text().splitlines())}
     stale = sorted(f for f, sha in man["c_sources"].items() if built.get(f) != sha)
     extra = sorted(set(built) - set(man["c_sources"]))
     if stale:
         return (f"lib{name}.so was not built from the current {', '.join(stale[:5])}"
-                f"{f' and {len(stale) - 5} more C files' if len(stale) > 5 else ''}; run `make lib`")
+                f"{f' and {len(stale) - 5} more C files' if len(stale) > 5 else ''}; run {build}")
     if extra:
-        return (f"lib{name}.so was built from C files the manifest does not list ({', '.join(extra)}): remove "
-                f"them from {folder} and run `make lib`")
+        return (f"lib{name}.so was built from C files the manifest does not list ({', '.join(extra)}); "
+                f"run {build}")
     return ""

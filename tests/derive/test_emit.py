@@ -131,6 +131,14 @@ def _make_lib(root: Path, *flags: str) -> list[str]:
     return sorted(Path(line.split()[-1]).name for line in res.stdout.splitlines() if " -c -o " in line)
 
 
+def _older_derive(folder: Path, c_file: str) -> None:
+    """What an older derive wrote: other bytes of one C file, with its hash in the manifest."""
+    man = json.loads((folder / "manifest.json").read_text())
+    sha = hashlib.sha256((folder / c_file).read_bytes()).hexdigest()
+    man["c_sources"][c_file] = man["files"][c_file] = sha
+    (folder / "manifest.json").write_text(json.dumps(man))
+
+
 @pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make")
 def test_regeneration_keeps_what_make_lib_built_from_unchanged_c(tmp_path):
     """A regeneration keeps the objects (and modification times) of unchanged C: make recompiles only the rest."""
@@ -141,10 +149,14 @@ def test_regeneration_keeps_what_make_lib_built_from_unchanged_c(tmp_path):
     assert _make_lib(out) == sorted(json.loads((out / "leonard" / "manifest.json").read_text())["c_sources"])
     src = out / "leonard" / "mass_matrix.c"
     src.write_text(src.read_text() + "/* an older derive */\n")
+    res = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "lib", f"GENERATED={out}"],
+                         capture_output=True, text=True)  # C that is not the manifest's is refused
+    assert res.returncode != 0 and "mass_matrix.c does not match its manifest hash" in res.stderr
+    _older_derive(out / "leonard", "mass_matrix.c")
     assert _make_lib(out) == ["mass_matrix.c"]
     subprocess.run([sys.executable, "-m", "derive", "leonard", "--force", "--out", str(out)], check=True, cwd=REPO,
                    capture_output=True)
-    with pytest.raises(runtime.GeneratedModelError, match="make lib"):  # built from the other mass_matrix.c
+    with pytest.raises(runtime.GeneratedModelError, match=r"run `eomc build .*gen/leonard`"):  # other mass_matrix.c
         runtime.load("leonard", root=out, backend="lib")
     assert _make_lib(out, "-n") == ["mass_matrix.c"]
     assert _make_lib(out) == ["mass_matrix.c"] and _make_lib(out, "-n") == []

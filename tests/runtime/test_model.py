@@ -122,19 +122,19 @@ def test_copy_loads(copy):
 
 def test_tampered_function_file(copy):
     (copy / "mass_matrix.casadi").write_bytes((copy / "sensor.casadi").read_bytes())
-    with pytest.raises(GeneratedModelError, match=r"mass_matrix.casadi does not match its manifest hash.*make models"):
+    with pytest.raises(GeneratedModelError, match=r"mass_matrix.casadi does not match its manifest hash.*run `eomc derive leonard --out .*` to regenerate"):
         runtime.load("leonard", root=copy.parent)
 
 
 def test_missing_file(copy):
     (copy / "sensor.casadi").unlink()
-    with pytest.raises(GeneratedModelError, match=r"sensor.casadi .*missing.*make models"):
+    with pytest.raises(GeneratedModelError, match=r"sensor.casadi .*missing.*eomc derive leonard --out"):
         runtime.load("leonard", root=copy.parent)
 
 
 def test_casadi_version_mismatch(copy):
     _edit_manifest(copy, versions=lambda m: {**m["versions"], "casadi": "3.0.0"})
-    with pytest.raises(GeneratedModelError, match=r"generated with CasADi 3.0.0.*make models"):
+    with pytest.raises(GeneratedModelError, match=r"generated with CasADi 3.0.0.*eomc derive leonard --out"):
         runtime.load("leonard", root=copy.parent)
 
 
@@ -143,7 +143,7 @@ def test_manifest_version_and_garbage(copy):
     with pytest.raises(GeneratedModelError, match=r"manifest version 99"):
         runtime.load("leonard", root=copy.parent)
     (copy / "manifest.json").write_text("{not json")
-    with pytest.raises(GeneratedModelError, match=r"not valid JSON.*make models"):
+    with pytest.raises(GeneratedModelError, match=r"not valid JSON.*`eomc derive MODEL.py --out .*`"):
         runtime.load("leonard", root=copy.parent)
 
 
@@ -154,8 +154,10 @@ def test_missing_model(tmp_path, copy):
         runtime.load("homr", root=copy.parent)
     with pytest.raises(KeyError, match=r"models there: homer, leonard, whipple$"):  # the repository's
         runtime.load("homr")
-    with pytest.raises(GeneratedModelError, match=r"missing manifest.json.*make models"):  # the folder itself
+    with pytest.raises(GeneratedModelError, match=r"missing manifest.json.*eomc derive MODEL.py --out"):  # the folder
         runtime.GeneratedModel(tmp_path / "nothing")
+    with pytest.raises(GeneratedModelError, match=r"missing manifest.json.*make models"):  # in generated/
+        runtime.GeneratedModel(runtime.model.GENERATED / "nothing")
 
 
 def test_stale_generated_files(monkeypatch):
@@ -206,7 +208,7 @@ def _regenerate_one(folder: Path, c_file: str) -> None:
 def test_compiled_library_backend(copy):
     m_casadi = runtime.load("leonard", root=copy.parent)  # nothing compiled yet
     assert m_casadi.backend == "casadi"
-    with pytest.raises(GeneratedModelError, match=r"no compiled library libleonard.so.*make lib"):
+    with pytest.raises(GeneratedModelError, match=r"no compiled library libleonard.so.*; run `eomc build .*/leonard`$"):
         runtime.load("leonard", root=copy.parent, backend="lib")
     out = _make_lib(copy)
     assert _compiled(out) == sorted(json.loads((copy / "manifest.json").read_text())["c_sources"])  # one per function
@@ -216,11 +218,12 @@ def test_compiled_library_backend(copy):
     F1, _ = m_lib.linear_model()
     np.testing.assert_allclose(F1, m_casadi.linear_model()[0], rtol=1e-13)
     # built once, nothing to do the second time
-    assert _compiled(_make_lib(copy, "-n")) == [] and "gcc" not in _make_lib(copy, "-n")
+    dry = _make_lib(copy, "-n")
+    assert _compiled(dry) == [] and "libleonard.so is current" in dry
 
     # one function's C changes: the library is stale, and make recompiles that file only
     _regenerate_one(copy, "mass_matrix.c")
-    with pytest.raises(GeneratedModelError, match=r"not built from the current mass_matrix.c; run `make lib`"):
+    with pytest.raises(GeneratedModelError, match=r"not built from the current mass_matrix.c; run `eomc build .*/leonard`"):
         runtime.load("leonard", root=copy.parent, backend="lib")
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
     assert _compiled(_make_lib(copy)) == ["mass_matrix.c"]
@@ -230,6 +233,9 @@ def test_compiled_library_backend(copy):
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
     with pytest.raises(GeneratedModelError, match=r"not built from the current constraint_bias.c, .* and \d+ more"):
         runtime.load("leonard", root=copy.parent, backend="lib")
+    out = _make_lib(copy)  # the objects are current: relinked and stamped, nothing compiled
+    assert _compiled(out) == [] and "built" in out and "(0 of 22 objects compiled)" in out
+    assert runtime.load("leonard", root=copy.parent).backend == "lib"
 
 
 def test_manifest_without_c_sources_asks_for_regeneration(copy):
@@ -237,7 +243,7 @@ def test_manifest_without_c_sources_asks_for_regeneration(copy):
     del man["c_sources"]  # what a derive before per-function C wrote (it had one <model>.c)
     (copy / "manifest.json").write_text(json.dumps(man))
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
-    with pytest.raises(GeneratedModelError, match=r"lists no C sources.*run `make models`, then `make lib`"):
+    with pytest.raises(GeneratedModelError, match=r"lists no C sources.*run `eomc derive leonard --out .*`, then `eomc build .*/leonard`"):
         runtime.load("leonard", root=copy.parent, backend="lib")
 
 
