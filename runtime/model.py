@@ -38,11 +38,19 @@ from runtime.casadi_tools import bind, bind_buffers
 
 
 def _generated_root() -> Path:
-    """The ``generated`` data package (installed or in the source tree)."""
+    """The ``generated`` data package beside ``runtime`` (installed or in the source tree).
+
+    Looked up beside this package first: a user's own ``./generated`` (what ``eomc derive FILE``
+    writes by default) must not stand in for the shipped models when the working directory is on
+    ``sys.path``.
+    """
+    beside = Path(__file__).resolve().parent.parent / "generated"
+    if (beside / "__init__.py").is_file():
+        return beside
     spec = importlib.util.find_spec("generated")
     if spec is not None and spec.origin:
         return Path(spec.origin).resolve().parent
-    return Path(__file__).resolve().parent.parent / "generated"
+    return beside
 
 
 GENERATED = _generated_root()

@@ -45,7 +45,7 @@ def test_bad_arguments():
 
 
 # --------------------------------------------------------------------------- derive / new
-@pytest.mark.parametrize("cmd", ["derive", "new"])
+@pytest.mark.parametrize("cmd", ["derive", "new", "build"])
 def test_derive_and_new_have_help(cmd):
     res = run("-m", "runtime", cmd, "--help")
     assert res.returncode == 0 and "usage" in res.stdout.lower(), res.stderr
@@ -82,6 +82,35 @@ def test_new_writes_a_skeleton_that_derives(tmp_path):
     assert F[0, 0] == pytest.approx(-c / m) and G[0, 0] == pytest.approx(1 / m)
     ss = interop.to_statespace(hover, outputs="H_S")
     assert ss.state_labels == ["x_d", "y_d", "theta_d", "x", "y", "theta"] and ss.input_labels == ["F", "tau"]
+
+
+def test_new_takes_a_path_or_a_name_with_dir(tmp_path, capsys):
+    from runtime import cli
+
+    assert cli.main(["new", str(tmp_path / "boat.py"), "--dir", str(tmp_path)]) == 2
+    assert "give a path, or a NAME with --dir, not both" in capsys.readouterr().err
+    assert cli.main(["new", str(tmp_path / "boat.txt")]) == 2
+    assert "a model file ends in .py" in capsys.readouterr().err
+    assert cli.main(["new", "boat", "--dir", str(tmp_path)]) == 0
+    assert cli.main(["new", str(tmp_path / "sub" / "raft.py")]) == 2
+    assert f"{tmp_path / 'sub'} is not a folder" in capsys.readouterr().err
+    assert (tmp_path / "boat.py").read_text() == cli.model_skeleton("boat")
+
+
+def test_build_of_a_folder_without_a_model_is_one_line(tmp_path, capsys):
+    from runtime import cli
+
+    assert cli.main(["build", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == f"eomc: error: {tmp_path} is not a generated model (no manifest.json)"
+
+
+def test_make_lib_runs_eomc_build():
+    """One implementation: the Makefile's lib target is `python -m runtime build` on every model of GENERATED."""
+    res = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "-n", "lib"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    line = next(x for x in res.stdout.splitlines() if "-m runtime build" in x)
+    assert line.split()[-3:] == ["generated/homer", "generated/leonard", "generated/whipple"] and "--dry-run" in line
 
 
 def test_study_options_reach_only_the_studies_that_declare_them(tmp_path):
