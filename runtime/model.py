@@ -168,8 +168,9 @@ def regenerate_command(folder: Path, man: dict | None = None) -> str:
     src, name = man["sources"], man["model"]
     sets = "".join(f" --set {shlex.quote(f'{k}={v!r}')}" for k, v in man.get("options", {}).items())
     out = "" if shipped else f" --out {_shown(folder.parent)}"
-    if src.get("model_file"):  # a model file anywhere
-        return f"run `eomc derive {_shown(folder / src['model_file'])}{sets}{out}` to regenerate"
+    if src.get("model_file"):  # a model file anywhere (a URDF's robot may have been renamed)
+        named = f" --name {name}" if src["model_file"].endswith(".urdf") else ""
+        return f"run `eomc derive {_shown(folder / src['model_file'])}{named}{sets}{out}` to regenerate"
     if model_source_hash(name) is None:
         return f"re-emit the model {name!r} the way it was made (no model file is recorded)"
     return REGENERATE if shipped and SOURCE_TREE and not sets else \

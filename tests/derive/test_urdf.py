@@ -164,6 +164,15 @@ def test_cli_derives_a_urdf_into_a_folder(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "runtime", "derive", str(tmp_path / "missing.urdf")],
                          capture_output=True, text=True, cwd=REPO)
     assert bad.returncode != 0 and "no URDF file" in bad.stderr
+    # the URDF is the model's source: recorded beside the generated folder, an edit makes it stale
+    assert man["sources"]["model_file"] == "../../tiny.urdf" and list(man["sources"]["files"]) == ["tiny.urdf"]
+    import runtime
+
+    assert runtime.load(tmp_path / "out" / "mini").name == "mini"
+    path.write_text(TINY.replace("<robot", "<!-- edited -->\n<robot", 1))
+    with pytest.raises(runtime.GeneratedModelError, match=r"tiny.urdf changed since they were generated\); run "
+                                                          r"`eomc derive .*tiny.urdf --name mini --out .*out`"):
+        runtime.load(tmp_path / "out" / "mini")
 
 
 SIBLINGS = """<robot name="fork">
