@@ -13,7 +13,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .model import Model
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -120,7 +123,7 @@ def default_out(item: str) -> Path:
     return REPO / "generated" if inside else Path.cwd() / "generated"
 
 
-def _describe(item: str, options: dict[str, Any], args: argparse.Namespace):
+def _describe(item: str, options: dict[str, Any], args: argparse.Namespace) -> Model:
     """The description of a shipped model, a model file or a URDF file."""
     from .model import ModelError
     from .pipeline import load_model
@@ -141,7 +144,7 @@ def _options_text(options: dict[str, Any]) -> str:
     return f" (options {', '.join(f'{k}={v!r}' for k, v in options.items())})" if options else ""
 
 
-def _current(folder: Path, model) -> bool:
+def _current(folder: Path, model: Model) -> bool:
     """True when folder's manifest records the model's present sources and options, and the
     present derive/ and CasADi/SymPy versions."""
     import casadi

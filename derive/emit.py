@@ -21,6 +21,7 @@ import sympy as sp
 
 from . import codegen, domains, laws, partition
 from .equations import Symbols, solve_kkt  # noqa: F401 (solve_kkt re-exported)
+from .model import Model
 from .pipeline import Derivation
 from .sym2casadi import SympyToCasADi
 
@@ -295,7 +296,7 @@ def derive_hash() -> str:
     return h.hexdigest()
 
 
-def source_hashes(md, folder: Path) -> dict:
+def source_hashes(md: Model, folder: Path) -> dict:
     """What ``folder`` (the model's generated folder) was made from, for the runtime's staleness check.
 
     ``model_sha256`` is the hash of the model file (of nothing for a model built in code),
