@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import keyword
 import os
 import re
@@ -80,6 +81,8 @@ MODEL_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
 def _derive(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("sympy") is None:
+        return _fail("derive needs the derive extra (SymPy): pip install 'eomc[derive]'")
     # a subprocess keeps SymPy and derive/ out of the runtime's interpreter; it runs in the working
     # directory, so relative paths and the default output (./generated for a file outside the
     # source tree) mean what they say
@@ -127,6 +130,11 @@ def _new(args: argparse.Namespace) -> int:
     as_path = args.name.endswith(".py") or os.sep in args.name or "/" in args.name
     if as_path and args.dir is not None:
         return _fail(f"new {args.name}: give a path, or a NAME with --dir, not both")
+    from . import model
+
+    if not as_path and args.dir is None and not model.SOURCE_TREE:
+        return _fail(f"new {args.name}: give the model file's path (eomc new {args.name}.py); a bare NAME writes "
+                     "derive/models/NAME.py of a source checkout")
     target = Path(args.name) if as_path else Path(args.dir or REPO / "derive" / "models") / f"{args.name}.py"
     if target.suffix != ".py":
         return _fail(f"new {args.name}: a model file ends in .py")

@@ -97,6 +97,22 @@ def test_new_takes_a_path_or_a_name_with_dir(tmp_path, capsys):
     assert (tmp_path / "boat.py").read_text() == cli.model_skeleton("boat")
 
 
+def test_outside_a_source_checkout_new_wants_a_path_and_derive_wants_sympy(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    import runtime.model
+    from runtime import cli
+
+    monkeypatch.setattr(runtime.model, "SOURCE_TREE", False)  # an installed wheel: derive/models is no place to write
+    assert cli.main(["new", "boat"]) == 2
+    assert "give the model file's path (eomc new boat.py)" in capsys.readouterr().err
+    assert not (REPO / "derive" / "models" / "boat.py").exists()
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "sympy" else find_spec(name, *a))
+    assert cli.main(["derive", "boat.py"]) == 2
+    assert "derive needs the derive extra (SymPy): pip install 'eomc[derive]'" in capsys.readouterr().err
+
+
 def test_build_of_a_folder_without_a_model_is_one_line(tmp_path, capsys):
     from runtime import cli
 
