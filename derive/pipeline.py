@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import inspect
@@ -9,9 +10,10 @@ import json
 import os
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from . import spatial, tree
@@ -63,27 +65,18 @@ def load_model(name: str | Path, options: Mapping[str, Any] | None = None) -> Mo
         ones it does).
     """
     path = model_file(name)
+    if path is None and _is_path(name):
+        raise ModelError(f"no model file {name}")
     if path is None:
         raise ModelError(f"no model {str(name)!r} in {MODELS_DIR} (have: {', '.join(available_models())})")
     options = dict(options or {})
     folder = path.parent
     _forget_modules_in(folder)  # the helpers of the model's folder are read afresh (and hashed below)
     before = set(sys.modules)
-    if folder == MODELS_DIR:
-        module = importlib.import_module(f"derive.models.{path.stem}")
+    with _importable(folder):
+        module = importlib.import_module(f"derive.models.{path.stem}") if folder == MODELS_DIR else _exec_file(path)
         build, kwargs = _build_options(module, path, options)
         md = build(**kwargs)
-    else:
-        sys.path.insert(0, str(folder))
-        try:
-            spec = importlib.util.spec_from_file_location(f"_eomc_model_{path.stem}", path)
-            assert spec is not None and spec.loader is not None
-            module = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(module)
-            build, kwargs = _build_options(module, path, options)
-            md = build(**kwargs)
-        finally:
-            sys.path.remove(str(folder))
     if not isinstance(md, Model):
         raise ModelError(f"{path}: build() returned {type(md).__name__}, not a derive.model.Model")
     md.source_file = path
@@ -94,11 +87,38 @@ def load_model(name: str | Path, options: Mapping[str, Any] | None = None) -> Mo
 
 def model_file(name: str | Path) -> Path | None:
     """The file of a shipped model name or of a model path (``.py``, resolved); None if there is none."""
-    text = str(name)
-    if isinstance(name, Path) or text.endswith(".py") or "/" in text or os.sep in text:
+    if _is_path(name):
         path = Path(name).expanduser().resolve()
         return path if path.is_file() else None
-    return MODELS_DIR / f"{text}.py" if text in available_models() else None
+    return MODELS_DIR / f"{name}.py" if name in available_models() else None
+
+
+def _is_path(name: str | Path) -> bool:
+    text = str(name)
+    return isinstance(name, Path) or text.endswith(".py") or "/" in text or os.sep in text
+
+
+@contextlib.contextmanager
+def _importable(folder: Path) -> Iterator[None]:
+    """The model file's folder first on ``sys.path`` (its helper modules import by their names)
+    while the file runs and builds; the shipped models' folder is a package and needs none."""
+    if folder == MODELS_DIR:
+        yield
+        return
+    sys.path.insert(0, str(folder))
+    try:
+        yield
+    finally:
+        sys.path.remove(str(folder))
+
+
+def _exec_file(path: Path) -> ModuleType:
+    """Run a model file as a module of its own (not importable by name: two folders may both have chain.py)."""
+    spec = importlib.util.spec_from_file_location(f"_eomc_model_{path.stem}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _build_options(module, path: Path, options: dict[str, Any]) -> tuple[Any, dict[str, Any]]:

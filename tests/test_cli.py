@@ -55,6 +55,10 @@ def test_derive_is_python_m_derive():
     res = run("-m", "runtime", "derive", "leonard")
     assert res.returncode == 0, res.stderr
     assert "leonard: up to date with derive/" in res.stdout
+    # a shipped model's file by path is the shipped model: the same manifest, in generated/ (the default
+    # for files in the source tree)
+    res = run("-m", "runtime", "derive", "derive/models/leonard.py")
+    assert res.returncode == 0 and "leonard: up to date with derive/ and leonard.py" in res.stdout, res.stderr
     res = run("-m", "runtime", "derive", "nothing", "--out", "/tmp/eomc-nothing")
     assert res.returncode == 1 and "no model 'nothing'" in res.stderr
 
