@@ -29,6 +29,7 @@ MANIFEST_VERSION = 1
 RESIDUAL_FLOOR = 1e-12
 SCALAR_OUTPUTS = {"T", "V_gravity", "cond"}  # kinetic and potential energy, condition number
 DERIVE_DIR = Path(__file__).parent
+SHIPPED = DERIVE_DIR.resolve().parent / "generated"  # the shipped models' folder (the `generated` package)
 TIMINGS = "timings.json"  # per-stage seconds of the last derivation (not committed, not in the manifest)
 
 
@@ -400,8 +401,8 @@ def write(d: Derivation, out_root: Path) -> Path:
     """Emit ``d`` into ``out_root/<model>`` atomically; returns the final folder."""
     name = d.model.name
     out_root.mkdir(parents=True, exist_ok=True)
-    init = out_root / "__init__.py"  # generated/ is an import package holding data
-    if not init.exists() or init.read_text() != PACKAGE_INIT:
+    init = out_root / "__init__.py"  # the shipped generated/ is an import package holding data (a user's is not)
+    if out_root.resolve() == SHIPPED and (not init.exists() or init.read_text() != PACKAGE_INIT):
         init.write_text(PACKAGE_INIT)
     with open(out_root / f".lock-{name}", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one writer per model at a time; the next waits

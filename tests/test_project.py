@@ -113,6 +113,7 @@ def test_derive_writes_the_named_folder_with_its_options_and_sources(project):
     assert sorted(src["files"]) == ["chain.py", "links.py"]  # the model file and the helper it imports
     assert src["files"]["links.py"] == runtime.model.hashlib.sha256(LINKS.encode()).hexdigest()
     assert src["files"]["chain.py"] == src["model_sha256"]
+    assert not (project / "generated" / "__init__.py").exists()  # a user's folder is no `generated` package
     info = ok(eomc(project, "info", "generated/chain3"))
     assert "options: n=3, length=0.5" in info and "forward_dynamics(q, qd, u, p) -> qdd(3, 1)" in info
 
