@@ -231,10 +231,12 @@ def test_compiled_library_backend(copy):
 
     (copy / "libleonard.so.sha256").write_text("0" * 64 + "  other.c\n")  # built from other C sources: ignored
     assert runtime.load("leonard", root=copy.parent).backend == "casadi"
-    with pytest.raises(GeneratedModelError, match=r"not built from the current configuration_rates.c, constraint_bias.c, .* and \d+ more"):
+    with pytest.raises(GeneratedModelError,
+                       match=r"not built from the current configuration_rates.c, constraint_bias.c, .* and \d+ more"):
         runtime.load("leonard", root=copy.parent, backend="lib")
     out = _make_lib(copy)  # the objects are current: relinked and stamped, nothing compiled
-    assert _compiled(out) == [] and "built" in out and "(0 of 22 objects compiled)" in out
+    n_c = len(json.loads((copy / "manifest.json").read_text())["c_sources"])
+    assert _compiled(out) == [] and "built" in out and f"(0 of {n_c} objects compiled)" in out
     assert runtime.load("leonard", root=copy.parent).backend == "lib"
 
 
