@@ -65,3 +65,24 @@ def state_names_index(model, name: str) -> int:
     from runtime.state_feedback import state_names
 
     return state_names(model).index(name)
+
+
+def test_the_page_as_a_user_follows_it(tmp_path):
+    """In a folder of one's own, the page's commands: eomc derive, eomc build, python hover.py (short)."""
+    import os
+    import shutil
+    import subprocess
+
+    from tests.test_project import eomc, ok
+
+    for name in ("quadrotor_slung.py", "hover.py"):
+        shutil.copy(EXAMPLE / name, tmp_path / name)
+    ok(eomc(tmp_path, "derive", "quadrotor_slung.py", "--out", "build"))
+    ok(eomc(tmp_path, "build", "build/quadrotor_slung"))
+    env = dict(os.environ, PYTHONPATH=str(EXAMPLE.parents[2]), OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, "hover.py", "--runs", "3", "--steps", "150", "--backend", "sx"], cwd=tmp_path,
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "LQR: 3 runs of" in res.stdout and "fallbacks 0" in res.stdout
+    assert runtime.load(tmp_path / "build" / "quadrotor_slung").backend == "lib"  # eomc build's library is taken
+    assert (tmp_path / "hover_lqr.png").stat().st_size > 10_000 and (tmp_path / "hover_mpc.png").stat().st_size > 10_000

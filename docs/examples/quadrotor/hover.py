@@ -10,6 +10,8 @@ The functions take the loaded model, so the test suite runs them on a model it d
 
 from __future__ import annotations
 
+import argparse
+
 from typing import Literal
 
 import numpy as np
@@ -74,20 +76,27 @@ def mpc_run(model: runtime.GeneratedModel, point: runtime.TrimResult, loop: Stat
     return mpc, run
 
 
-def main(folder: str = "build/quadrotor_slung") -> None:
-    model = runtime.load(folder)
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="The slung-load quadrotor back to hover: LQR and MPC, with plots.")
+    ap.add_argument("folder", nargs="?", default="build/quadrotor_slung", help="the generated model folder")
+    ap.add_argument("--runs", type=int, default=200, help="LQR runs in the one compiled call")
+    ap.add_argument("--steps", type=int, default=300, help="controller periods per run")
+    ap.add_argument("--backend", choices=["c", "sx"], default="c", help="the loop as C or on CasADi's VM")
+    args = ap.parse_args(argv)
+    model = runtime.load(args.folder)
     point = hover(model)
     mass = sum(model.param(k) for k in ("m", "m_L"))
     print(f"hover thrusts {point.u} N; (m + m_L) g / 4 = {mass * model.param('g') / 4:.6f} N")
-    design, loop, res = lqr_runs(model, point)
+    design, loop, res = lqr_runs(model, point, runs=args.runs, steps=args.steps, backend=args.backend)
     print(f"LQR: {len(res.final)} runs of {res.trace['t'][-1]:.0f} s in {res.seconds:.2f} s; "
           f"final |x| at most {np.abs(res.final[:, 0]).max():.2e} m, "
           f"thrust limit active {100 * res.saturated_fraction.mean():.1f} % of periods")
     fig, _ = runtime.plot.run(res, model=model, states=["x", "z", "theta", "alpha"], run=None, alpha=0.3,
                               reference=design.z0)
     fig.savefig("hover_lqr.png")
-    mpc, run = mpc_run(model, point, loop)
-    print(f"MPC: median step {1e3 * np.median(run.step_time[1:]):.2f} ms, fallbacks {mpc.stats.fallbacks}")
+    mpc, run = mpc_run(model, point, loop, steps=args.steps)
+    print(f"MPC: median step {1e3 * np.median(run.step_time[1:]):.2f} ms, fallbacks {mpc.stats.fallbacks}, "
+          f"final |x| {abs(run.x[-1, 0]):.2e} m")
     fig, _ = runtime.plot.run(run, model=model, states=["x", "z", "theta", "alpha"], reference=design.z0)
     fig.savefig("hover_mpc.png")
 
