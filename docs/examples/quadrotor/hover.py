@@ -11,7 +11,6 @@ The functions take the loaded model, so the test suite runs them on a model it d
 from __future__ import annotations
 
 import argparse
-
 from typing import Literal
 
 import numpy as np
