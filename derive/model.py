@@ -1013,6 +1013,10 @@ class Model:
     def _check_partition(self) -> None:
         if self.partition is None:
             return
+        if self.groups:
+            raise ModelError(f"model {self.name!r}: a partition q1 / q2 splits plain coordinates, but joints "
+                             f"{[g.joint for g in self.groups]} have quaternion (or cos, sin) coordinates; use the "
+                             "state-feedback loop (runtime.state_feedback) for such a model")
         q1, q2 = list(self.partition.q1), list(self.partition.q2)
         if sorted(map(str, q1 + q2)) != sorted(map(str, self.q)) or set(q1) & set(q2):
             raise ModelError(f"model {self.name!r}: partition q1 {q1} / q2 {q2} must split the coordinates {self.q}")

@@ -159,3 +159,17 @@ def test_continuous_joints_take_cos_and_sin(tmp_path):
     pm = pin.buildModelFromXML(text)
     assert pm.nq == len(md.q) and pm.nv == md.nv
     _against_pinocchio(ours, pm, states=6, actuated_from=0)
+
+
+def test_a_partition_or_a_declared_linearization_of_quaternion_coordinates_is_refused():
+    from derive.model import Linearization, ModelError, Partition
+    from derive.pipeline import derive as run
+
+    md = free_body.build(pendulum=False)
+    md.partition = Partition(q1=md.q[:3], q2=md.q[3:])
+    with pytest.raises(ModelError, match=r"partition q1 / q2 splits plain coordinates, but joints \['base'\]"):
+        md.validate()
+    md = free_body.build(pendulum=False)
+    md.linearization = Linearization(states=[], nominal={})
+    with pytest.raises(ModelError, match=r"declared linearization takes plain coordinates .* \['base'\]"):
+        run(md, samples=4)
