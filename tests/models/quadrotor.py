@@ -16,9 +16,8 @@ from derive.model import Linearization, Model, T
 SPIN = (1, -1, 1, -1)
 
 
-def build(name: str = "quadrotor") -> Model:
-    """The quadrotor description, linearized about hover at the origin (nominal inputs solved)."""
-    md = Model(name, "quadrotor: rigid body with four rotor thrusts and their drag torques")
+def _rigid_body(md: Model, B, G) -> None:
+    """Parameters, the body at its mass centre G in frame B, gravity, and the four rotors."""
     P = md.parameter
     m = P("m", 1.2, "kg", "mass", "positive")
     l = P("l", 0.2, "m", "arm length (mass centre to rotor axis)", "positive")
@@ -27,17 +26,21 @@ def build(name: str = "quadrotor") -> Model:
     Izz = P("Izz", 0.022, "kg m^2", "moment of inertia about B.z", "positive")
     k_tau = P("k_tau", 0.016, "m", "rotor drag torque per unit thrust", "positive")
     g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
-
-    x, y, z, psi, theta, phi = md.coordinates("x y z psi theta phi", units="m m m rad rad rad")
-    N, O = md.inertial_frame("N")
-    B = N.orientnew("B", "Body", [psi, theta, phi], "ZYX")
-    G = O.locatenew("G", x * N.x + y * N.y + z * N.z)
     md.body("body", G, B, m, ixx=Ixx, iyy=Iyy, izz=Izz)
-    md.gravity(-g * N.z)
+    md.gravity(-g * md.inertial.z)
     thrusts = md.input("T1 T2 T3 T4", units="N N N N")
     for Ti, arm, s in zip(thrusts, (B.x, B.y, -B.x, -B.y), SPIN):
         md.force(G.locatenew(f"R{len(md.loads)}", l * arm), Ti * B.z, "body")
         md.torque(-s * k_tau * Ti * B.z, "body")
+
+
+def build(name: str = "quadrotor") -> Model:
+    """The quadrotor description, linearized about hover at the origin (nominal inputs solved)."""
+    md = Model(name, "quadrotor: rigid body with four rotor thrusts and their drag torques")
+    x, y, z, psi, theta, phi = md.coordinates("x y z psi theta phi", units="m m m rad rad rad")
+    N, O = md.inertial_frame("N")
+    B = N.orientnew("B", "Body", [psi, theta, phi], "ZYX")
+    _rigid_body(md, B, O.locatenew("G", x * N.x + y * N.y + z * N.z))
     for name_, expr in (("x", x), ("y", y), ("z", z)):
         md.output(f"pos_{name_}", expr, "position")
     qs = [x, y, z, psi, theta, phi]
@@ -53,20 +56,7 @@ def build_free(name: str = "quadrotor_free") -> Model:
     """The same quadrotor on a free joint: position and unit quaternion, body-frame speeds (no
     Euler-angle singularity; linearized at run time, in the tangent space)."""
     md = Model(name, "quadrotor on a free joint: four rotor thrusts and their drag torques")
-    P = md.parameter
-    m = P("m", 1.2, "kg", "mass", "positive")
-    l = P("l", 0.2, "m", "arm length (mass centre to rotor axis)", "positive")
-    Ixx = P("Ixx", 0.012, "kg m^2", "moment of inertia about B.x", "positive")
-    Iyy = P("Iyy", 0.012, "kg m^2", "moment of inertia about B.y", "positive")
-    Izz = P("Izz", 0.022, "kg m^2", "moment of inertia about B.z", "positive")
-    k_tau = P("k_tau", 0.016, "m", "rotor drag torque per unit thrust", "positive")
-    g = P("g", 9.81, "m/s^2", "gravity (along -N.z)", "positive")
-    N, _ = md.inertial_frame("N")
+    md.inertial_frame("N")
     B, G = md.free("base", "body")  # the origin at the mass centre
-    md.body("body", G, B, m, ixx=Ixx, iyy=Iyy, izz=Izz)
-    md.gravity(-g * N.z)
-    thrusts = md.input("T1 T2 T3 T4", units="N N N N")
-    for Ti, arm, s in zip(thrusts, (B.x, B.y, -B.x, -B.y), SPIN):
-        md.force(G.locatenew(f"R{len(md.loads)}", l * arm), Ti * B.z, "body")
-        md.torque(-s * k_tau * Ti * B.z, "body")
+    _rigid_body(md, B, G)
     return md
