@@ -23,7 +23,7 @@ import json
 import math
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -169,7 +169,9 @@ class GeneratedModel:
     def __getattr__(self, name: str) -> GeneratedFunction:
         if name.startswith("_"):
             raise AttributeError(name)
-        return self.function(name)
+        fn = self.function(name)
+        self.__dict__[name] = fn  # found directly from now on: __getattr__ runs after a failed lookup
+        return fn
 
     def __dir__(self):
         return list(super().__dir__()) + list(self._functions)
@@ -215,6 +217,7 @@ class GeneratedModel:
         f = self._domain
         with f._lock:
             f._inbufs[0][:] = p
+            f._pkey = None
             f._eval()
             inside = f._outbufs[0][0] == 1.0
         if not inside:
@@ -291,14 +294,25 @@ class GeneratedFunction:
         self._maps: dict[tuple, tuple] = {}
         self._nsig = len(self.in_names) - self._has_p
         self._one_vector = len(self.out_shapes) == 1 and self.out_shapes[0][1] == 1 and not self.out_scalar[0]
-        self._p_custom = True  # parameter buffer not yet filled
         self._check_p = self._has_p and self.name != DOMAIN_FUNCTION
-        self._p_ok = b""  # bytes of the last parameter vector in the buffer that passed the domain check
+        # bytes of the parameter buffer when they are known finite and inside the domains (None: unknown);
+        # the defaults' own bytes object when it holds the defaults
+        self._default_key = model.params.tobytes()
+        self._pkey: bytes | None = None
         self._domain_eval: Any = None  # the domain function bound to this function's parameter buffer
         self._sx: ca.Function | None = None
         self._lock = threading.Lock()  # the buffers are shared: one call at a time per function
         self._sig_shapes = self._flat_shapes[:self._nsig]
+        self._sigbufs = self._inbufs[:self._nsig]
         self._sigbuf = self._inall[:sum(s[0] for s in self._sig_shapes)]  # the signals lead, p is last
+        self._pbuf = self._inbufs[-1] if self._has_p else None
+        self._pshape = self._flat_shapes[-1] if self._has_p else None
+        # the fast path: memoryviews of the signal buffers (none when a signal is a matrix: those
+        # arrive row-major and are transposed on the slow path)
+        self._sigviews = [memoryview(b) for b in self._sigbufs] if all(c == 1 for _, c in self.in_shapes) else None
+        self._signals_finite = _finiteness_test(self._sigbuf)
+        self._params_finite = _finiteness_test(self._pbuf) if self._has_p else None
+        self._out0 = self._outbufs[0] if self._outbufs else None
 
     @property
     def sx(self) -> ca.Function:
@@ -343,52 +357,100 @@ class GeneratedFunction:
     def __call__(self, *args, p: ParamsLike = None):
         """Evaluate once. Vectors come back 1-D, matrices 2-D, scalars as float; several outputs as a tuple.
 
+        Outputs are fresh arrays: a result kept by the caller is never overwritten by a later call.
         Thread-safe: the preallocated buffers are shared, so calls of one function are serialized.
         """
-        if len(args) != self._nsig:
-            args, p = self._split_p(args, p, self.name)
-        bufs, shapes = self._inbufs, self._flat_shapes
-        with self._lock:
-            try:  # fast path: 1-D float arrays of the right sizes, one copy into the signal buffer
-                if [a.shape for a in args] != self._sig_shapes:
-                    raise ValueError
-                np.concatenate(args, out=self._sigbuf, casting="same_kind")  # refuses complex
-            except (AttributeError, TypeError, ValueError):
-                for k, (buf, a) in enumerate(zip(bufs, args)):
-                    buf[:] = self._slow_input(a, k)
-            if self._has_p:
-                if p is None:
-                    if self._p_custom:  # the buffer holds defaults unless the last call overrode them
-                        bufs[-1][:] = self.model.params
-                        self._p_custom = False
-                else:  # a full vector goes straight in (the reduction below checks it is finite)
-                    if type(p) is np.ndarray and p.shape == shapes[-1] and p.dtype.kind != "c":
-                        bufs[-1][:] = p
-                    else:
-                        bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
-                    self._p_custom = True
-            if not math.isfinite(np.add.reduce(self._inall)):
-                self._report_nonfinite()
-            if self._check_p and p is not None and bufs[-1].tobytes() != self._p_ok:
-                self._check_domain()
+        n = self._nsig
+        if len(args) != n:
+            args, p = (args[:n], args[n]) if len(args) == n + 1 and p is None and self._has_p \
+                else self._split_p(args, p, self.name)
+        lock = self._lock
+        lock.acquire()  # (cheaper than a with-block)
+        try:
+            if self._sigviews is None or not self._fill_fast(args, p):
+                self._fill(args, p)
             self._eval()
             if self._one_vector:
-                return self._outbufs[0].copy()
+                return self._out0.copy()
             outs = [float(b[0]) if sc else _shape_out(b, s)
                     for b, s, sc in zip(self._outbufs, self.out_shapes, self.out_scalar)]
+        finally:
+            lock.release()
         return outs[0] if len(outs) == 1 else tuple(outs)
+
+    def _fill_fast(self, args: tuple, p: ParamsLike) -> bool:
+        """Fill the input buffers from native float64 arrays of exactly the vector shapes (p None or
+        such a vector), all finite: what most calls pass. False, with nothing raised, otherwise
+        (:meth:`_fill` then converts, checks and names what is wrong). Raises only
+        :class:`ParameterDomainError`.
+
+        A memoryview assignment copies only between buffers of one format ('d') and one shape:
+        the dtype and shape checks and the copy in one C call.
+        """
+        try:
+            for view, a in zip(self._sigviews, args):
+                view[:] = a
+        except (TypeError, ValueError):  # not a buffer, or another format or shape
+            return False
+        if not self._signals_finite():
+            return False
+        if p is None:
+            if self._pkey is not self._default_key:
+                self._pbuf[...] = self.model.params
+                self._pkey = self._default_key
+            return True
+        if type(p) is not np.ndarray or p.shape != self._pshape or p.dtype is not _FLOAT:
+            return False
+        key = p.tobytes()
+        if key != self._pkey:  # new parameters: finite, then inside the domains
+            self._pkey = None
+            self._pbuf[...] = p
+            if not self._params_finite():
+                return False
+            self._check_domain()
+            self._pkey = key
+        return True
+
+    def _fill(self, args: tuple, p: ParamsLike) -> None:
+        """Any accepted input (lists, other dtypes, (n, 1) columns, row-major matrices, dicts of
+        parameters): converted, shape-checked, checked finite and the parameters checked against
+        their domains, each with a clear error."""
+        bufs = self._inbufs
+        for k, (buf, a) in enumerate(zip(bufs, args)):
+            buf[:] = self._slow_input(a, k)
+        checked = True  # the parameter buffer holds parameters known inside the domains
+        if self._has_p:
+            if p is None:
+                if self._pkey is not self._default_key:
+                    bufs[-1][:] = self.model.params
+                    self._pkey = self._default_key
+            else:
+                self._pkey = None
+                if type(p) is np.ndarray and p.shape == self._pshape and p.dtype.kind != "c":
+                    bufs[-1][:] = p  # a full vector goes straight in (the reduction below checks it is finite)
+                    checked = False
+                else:
+                    bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
+        if not math.isfinite(np.add.reduce(self._inall)):
+            self._report_nonfinite()
+        if not checked:
+            self._check_domain()
+        if self._has_p and self._pkey is None:
+            self._pkey = bufs[-1].tobytes()
 
     def _check_domain(self) -> None:
         """The domain check of the parameter buffer, in place: the domain function reads it directly."""
+        if not self._check_p:
+            return
         if self._domain_eval is None:
             dom = self.model._domain
             self._domain_out = [np.zeros(int(np.prod(s))) for s in dom.out_shapes]
             self._domain_buf, self._domain_eval = bind_buffers(dom.casadi, [self._inbufs[-1]], self._domain_out)
+            self._domain_inside = memoryview(self._domain_out[0])  # (indexing gives a float, cheaply)
         self._domain_eval()
-        if self._domain_out[0][0] != 1.0:
+        if self._domain_inside[0] != 1.0:
             p = self._inbufs[-1].copy()
             raise ParameterDomainError(f"model {self.model.name!r}: {self.model.domain_violations(p)}")
-        self._p_ok = self._inbufs[-1].tobytes()
 
     def _report_nonfinite(self) -> None:
         """Name the non-finite input; a sum that merely overflowed (all entries finite) is fine."""
@@ -473,6 +535,19 @@ class GeneratedFunction:
 
 
 # ---- helpers ---------------------------------------------------------------------------
+_FLOAT = np.dtype(float)  # native float64: the one dtype the fast path copies without conversion
+
+
+def _finiteness_test(x: np.ndarray) -> Callable[[], bool]:
+    """A cheap test that the float64 vector ``x`` (a buffer, read at each test) is finite: its
+    sum, for a few entries, else its dot product with itself, whichever costs less. An overflow
+    says no: callers then look entry by entry."""
+    if x.size <= 16:
+        view = memoryview(x)
+        return lambda: math.isfinite(sum(view))
+    return lambda: math.isfinite(x.dot(x))
+
+
 def _shape_str(shape: tuple) -> str:
     return f"({shape[0]},)" if shape[1] == 1 else str(shape)
 
