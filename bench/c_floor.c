@@ -1,6 +1,7 @@
 /* The floor for a generated function: call it from C in a tight loop.
- * usage: c_floor LIB.so FUNCTION N < inputs   (inputs: all input entries, whitespace separated)
- * prints nanoseconds per call. */
+ * usage: c_floor LIB.so FUNCTION N [REPEATS] < inputs   (inputs: all input entries, whitespace separated)
+ * prints nanoseconds per call: the best of REPEATS (default 1) loops of N calls, so that a loop the
+ * scheduler interrupted does not count on a shared machine. */
 #include <dlfcn.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -24,11 +25,11 @@ static void *sym(void *lib, const char *fn, const char *suffix) {
 static casadi_int nnz(const casadi_int *sp) { return sp[2] == 1 ? sp[0] * sp[1] : sp[2 + sp[1]]; }
 
 int main(int argc, char **argv) {
-  if (argc != 4) { fprintf(stderr, "usage: %s LIB FUNCTION N < inputs\n", argv[0]); return 2; }
+  if (argc != 4 && argc != 5) { fprintf(stderr, "usage: %s LIB FUNCTION N [REPEATS] < inputs\n", argv[0]); return 2; }
   void *lib = dlopen(argv[1], RTLD_NOW);
   if (!lib) { fprintf(stderr, "%s\n", dlerror()); return 2; }
   const char *fn = argv[2];
-  long n = atol(argv[3]);
+  long n = atol(argv[3]), repeats = argc == 5 ? atol(argv[4]) : 1;
   fun_t f = (fun_t)sym(lib, fn, "");
   casadi_int sz_arg, sz_res, sz_iw, sz_w, n_in = ((count_t)sym(lib, fn, "_n_in"))(),
              n_out = ((count_t)sym(lib, fn, "_n_out"))();
@@ -47,16 +48,19 @@ int main(int argc, char **argv) {
     if (!first) first = a;
   }
   for (casadi_int i = 0; i < n_out; i++) res[i] = malloc(nnz(spo(i)) * sizeof(double));
-  double sink = 0, base = first[0];
-  struct timespec t0, t1;
-  clock_gettime(CLOCK_MONOTONIC, &t0);
-  for (long k = 0; k < n; k++) {
-    first[0] = base + 1e-9 * (k & 7); /* a changing input: nothing can be hoisted */
-    f(arg, res, iw, w, 0);
-    sink += res[0][0];
+  double sink = 0, base = first[0], ns = -1;
+  for (long r = 0; r < repeats; r++) {
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (long k = 0; k < n; k++) {
+      first[0] = base + 1e-9 * (k & 7); /* a changing input: nothing can be hoisted */
+      f(arg, res, iw, w, 0);
+      sink += res[0][0];
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    double t = ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n;
+    if (ns < 0 || t < ns) ns = t;
   }
-  clock_gettime(CLOCK_MONOTONIC, &t1);
-  double ns = ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n;
   printf("%.3f %g\n", ns, sink);
   return 0;
 }

@@ -1,12 +1,17 @@
-"""Per-call and per-sample cost of a generated function, every route side by side.
+"""Per-call and per-sample cost of a generated function through the runtime, beside the floor.
 
     make bench                 (builds the shared libraries first)
-    python bench/calls.py [--model leonard] [--function forward_dynamics] [--samples 20000]
+    python bench/calls.py [--model leonard] [--function forward_dynamics] [--chains 6 12] [--samples 20000]
 
-Routes: a CasADi Function called with numpy arrays, the runtime's call
-path (buffers) on the CasADi VM and on the compiled library, the runtime's batch (map) on
-both, and the floor: the generated C called in a C loop. Ratios are against the floor.
-Timings only; nothing here asserts.
+Per model and function, one table: the floor (the generated C called in a C loop,
+``bench/c_floor.c``); the runtime's single call on the compiled library with p omitted, with the
+same p vector every call, and with a new p every call (the parameter-domain check runs each
+time); the runtime's call on CasADi's VM; a CasADi Function called with numpy; the runtime's
+batch per sample on both backends; and, for the spatial chains of ``tests/models/chain.py``
+(derived into a temporary folder and compiled as ``make lib`` does), ``pin.aba`` from Python on
+one state. Every time is the best of many short repeats, so that a shared machine's other
+processes count as little as they can. Ratios and differences are against the floor; the last
+table holds the targets. Timings only; nothing here asserts.
 """
 
 from __future__ import annotations
@@ -16,7 +21,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import timeit  # noqa: E402
@@ -28,13 +32,17 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 import runtime  # noqa: E402
+from bench.scaling import c_floor, compile_all  # noqa: E402
 
 DEFAULT = {"leonard": ["forward_dynamics"], "homer": ["forward_dynamics", "pd_control"], "whipple": ["forward_dynamics"]}
+CHAINS = [6, 12]
+TARGET_OVER_FLOOR, TARGET_HOMER_FD = 1e-6, 2e-6  # seconds: runtime call - floor; HOMER's forward dynamics per call
 
 
-def per_call(fn, number: int) -> float:
-    fn()
-    return min(timeit.repeat(fn, number=number, repeat=5)) / number
+def best(fn, repeat: int = 200, seconds: float = 3e-4) -> float:
+    """Seconds per call of ``fn``: the best of ``repeat`` timings of about ``seconds`` each."""
+    number = max(1, int(seconds / (timeit.timeit(fn, number=20) / 20)))
+    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
 
 
 def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
@@ -54,83 +62,129 @@ def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
     return vals
 
 
-def c_floor(model, fname: str, vals, calls: int) -> float | None:
-    lib = model.folder / f"lib{model.name}.so"
-    if not lib.exists():
-        return None
-    exe = Path(tempfile.gettempdir()) / "eomc_c_floor"
-    subprocess.run(["gcc", "-O2", "-o", str(exe), str(REPO / "bench" / "c_floor.c"), "-ldl"], check=True)
-    data = " ".join(f"{x:.17g}" for v in vals for x in np.ravel(v))
-    out = subprocess.run([str(exe), str(lib), fname, str(calls)], input=data, capture_output=True, text=True,
-                         check=True)
-    return float(out.stdout.split()[0]) * 1e-9
-
-
-def domain_check_rows(f, vals) -> list[tuple[str, float, float]]:
-    """Two calls with the same full parameter vector against two that alternate between two
-    valid vectors, so every call of the second pair runs the parameter-domain check."""
-    if f.in_names[-1] != "p":
-        return []
+def call_rows(f, vals) -> list[tuple[str, float]]:
+    """The single-call routes of one function (p omitted, the same p, a new p every call)."""
+    if f.in_names[-1] != "p" or vals[-1].size == 0:  # no parameters (or none left: literals baked in)
+        return [("runtime call", best(lambda: f(*vals)))]
     sig, pa = vals[:-1], vals[-1]
     pb = pa.copy()
-    pb[f.model.param_names.index(f.model.param_names[0])] *= 1 + 1e-9  # still inside its domain
-    same = per_call(lambda: (f(*sig, pa), f(*sig, pa)), 10000) / 2
-    changed = per_call(lambda: (f(*sig, pa), f(*sig, pb)), 10000) / 2
-    return [("  same p every call (domain check skipped)", same, same),
-            ("  p changed every call (domain check runs)", changed, changed)]
+    pb[0] *= 1 + 1e-9  # still inside its domain: every shipped domain is open or closed at 0
+    return [("runtime call, p omitted", best(lambda: f(*sig))),
+            ("runtime call, the same p vector", best(lambda: f(*sig, p=pa))),
+            ("runtime call, a new p every call", best(lambda: (f(*sig, p=pa), f(*sig, p=pb))) / 2)]
 
 
-def bench(model_name: str, fname: str, samples: int) -> list[tuple[str, float, float]]:
+def bench(folder: Path, fname: str, samples: int, exe: Path, pin_n: int | None = None) -> list[tuple[str, float]]:
+    """(route, seconds per call or per sample) of ``fname`` of the model in ``folder``."""
     rng = np.random.default_rng(0)
-    rows = []
-    m_vm = runtime.load(model_name, backend="casadi")
+    m_vm = runtime.load(folder.name, root=folder.parent, backend="casadi")
     vals = sample_inputs(m_vm, fname, rng)
-    f_vm = m_vm.function(fname)
-    t = per_call(lambda: f_vm.casadi(*vals), 5000)
-    rows.append(("CasADi Function called with numpy", t, t))
-    t = per_call(lambda: f_vm(*vals), 20000)
-    rows.append(("runtime call (buffers, CasADi VM)", t, t))
-    rows += domain_check_rows(f_vm, vals)
-    stacked = [np.tile(v, (samples, 1)) for v in vals]
-    t = per_call(lambda: f_vm.batch(*stacked), 3) / samples
-    rows.append((f"runtime batch, CasADi VM (N={samples})", float("nan"), t))
+    rows: list[tuple[str, float]] = []
     try:
-        m_lib = runtime.load(model_name, backend="lib")
+        m_lib = runtime.load(folder.name, root=folder.parent, backend="lib")
     except runtime.GeneratedModelError:
-        print("  (no compiled library: run `make lib` for the compiled rows)")
-        return rows
-    f_lib = m_lib.function(fname)
-    t = per_call(lambda: f_lib(*vals), 20000)
-    rows.append(("runtime call (buffers, compiled C)", t, t))
-    rows += domain_check_rows(f_lib, vals)
-    if f_lib.in_names[-1] == "p":
-        t = per_call(lambda: f_lib(*vals[:-1]), 20000)
-        rows.append(("  same, p omitted (defaults)", t, t))
-    t = per_call(lambda: f_lib.batch(*stacked), 3) / samples
-    rows.append((f"runtime batch, compiled C (N={samples})", float("nan"), t))
-    floor = c_floor(m_lib, fname, vals, 200000)
-    if floor is not None:
-        rows.append(("floor: generated C in a C loop", floor, floor))
+        print(f"  ({folder.name}: no compiled library: run `make lib` for the compiled rows)")
+        m_lib = None
+    if m_lib is not None:
+        rows.append(("floor: generated C in a C loop",
+                     c_floor(exe, folder / f"lib{m_lib.name}.so", fname, vals, 2000, 100)))
+        f_lib = m_lib.function(fname)
+        rows += [(f"{name} (compiled C)", t) for name, t in call_rows(f_lib, vals)]
+    f_vm = m_vm.function(fname)
+    rows.append(("runtime call, CasADi VM backend", best(lambda: f_vm(*vals))))
+    rows.append(("CasADi Function called with numpy", best(lambda: f_vm.casadi(*vals), repeat=20)))
+    stacked = [np.tile(v, (samples, 1)) for v in vals]
+    if m_lib is not None:
+        rows.append((f"runtime batch per sample, compiled C (N={samples})",
+                     best(lambda: f_lib.batch(*stacked), repeat=5, seconds=0) / samples))
+    rows.append((f"runtime batch per sample, CasADi VM (N={samples})",
+                 best(lambda: f_vm.batch(*stacked), repeat=3, seconds=0) / samples))
+    if pin_n is not None:
+        rows.append(("pin.aba from Python, one state", pin_aba(pin_n, vals)))
     return rows
+
+
+def pin_aba(n: int, vals: list[np.ndarray]) -> float:
+    """Seconds per ``pin.aba`` call on the n-link chain (the same links, built by the oracle)."""
+    import pinocchio as pin
+
+    from tests.oracles.pinocchio_chain import pinocchio_model
+
+    model = pinocchio_model(n)
+    data = model.createData()
+    q, qd, tau = vals[:3]
+    return best(lambda: pin.aba(model, data, q, qd, tau))
+
+
+def derive_chains(sizes: list[int], out: Path) -> list[Path]:
+    """The chains derived and written into ``out`` and compiled (``make lib``); [] when that fails."""
+    from derive.emit import write
+    from derive.pipeline import derive
+    from tests.models.chain import build
+
+    folders = []
+    for n in sizes:
+        print(f"chain n={n}: deriving ...", file=sys.stderr, flush=True)
+        folders.append(write(derive(build(n)), out))
+    print("compiling the chains (make lib) ...", file=sys.stderr, flush=True)
+    compile_all(folders[0], timeout=600)
+    return folders
+
+
+def print_table(title: str, rows: list[tuple[str, float]]) -> float | None:
+    floor = next((t for name, t in rows if name.startswith("floor")), None)
+    print(f"\n### {title}\n")
+    print("| route | per call | x floor | - floor |")
+    print("|---|---:|---:|---:|")
+    for name, t in rows:
+        ratio = f"{t / floor:.1f}" if floor else "-"
+        over = f"{(t - floor) * 1e6:+.3f} us" if floor and not name.startswith(("floor", "runtime batch")) else "-"
+        print(f"| {name} | {t * 1e6:.3f} us | {ratio} | {over} |")
+    return floor
+
+
+def print_targets(results: dict[str, list[tuple[str, float]]]) -> None:
+    print("\n### Targets (compiled C: runtime call - floor <= 1 us; HOMER's forward dynamics <= 2 us per call)\n")
+    print("| target | measured | verdict |")
+    print("|---|---:|---|")
+    for title, rows in results.items():
+        t = dict(rows)
+        floor = t.get("floor: generated C in a C loop")
+        calls = {name: v for name, v in t.items() if name.startswith("runtime call") and "compiled" in name
+                 and "new p" not in name}
+        if floor is None or not calls:
+            print(f"| {title}: runtime call - floor <= 1 us | not measured (no library) | - |")
+            continue
+        worst = max(calls.values())
+        print(f"| {title}: runtime call - floor <= 1 us (p omitted and the same p) | {(worst - floor) * 1e6:+.3f} us"
+              f" | {'met' if worst - floor <= TARGET_OVER_FLOOR else 'missed'} |")
+        if title == "homer.forward_dynamics":
+            print(f"| homer.forward_dynamics per call <= 2 us (p omitted and the same p) | {worst * 1e6:.3f} us "
+                  f"| {'met' if worst <= TARGET_HOMER_FD else 'missed'} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", action="append", help="model(s) (default: all generated)")
     ap.add_argument("--function", action="append", help="function(s) (default: per model)")
+    ap.add_argument("--chains", type=int, nargs="*", default=CHAINS, help="chain sizes (none: skip the chains)")
     ap.add_argument("--samples", type=int, default=20000)
     args = ap.parse_args()
     models = args.model or [m for m in DEFAULT if (REPO / "generated" / m / "manifest.json").exists()]
-    for mname in models:
-        for fname in args.function or DEFAULT.get(mname, ["forward_dynamics"]):
-            rows = bench(mname, fname, args.samples)
-            floor = next((r[2] for r in rows if r[0].startswith("floor")), None)
-            print(f"\n{mname}.{fname}")
-            print(f"  {'route':44s} {'per call':>12s} {'per sample':>12s} {'x floor':>9s}")
-            for name, call, sample in rows:
-                ratio = f"{sample / floor:9.1f}" if floor else "        -"
-                c = "           -" if np.isnan(call) else f"{call * 1e6:9.3f} us"
-                print(f"  {name:44s} {c} {sample * 1e6:9.3f} us {ratio}")
+    results: dict[str, list[tuple[str, float]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = Path(tmp) / "c_floor"
+        for mname in models:
+            for fname in args.function or DEFAULT.get(mname, ["forward_dynamics"]):
+                results[f"{mname}.{fname}"] = bench(REPO / "generated" / mname, fname, args.samples, exe)
+        for n, folder in zip(args.chains, derive_chains(args.chains, Path(tmp)) if args.chains else []):
+            results[f"chain n={n}.forward_dynamics"] = bench(folder, "forward_dynamics", args.samples, exe, n)
+    for title, rows in results.items():
+        print_table(title, rows)
+    print("\nfloor: the generated C from C. runtime call: one Python call of the compiled library through "
+          "preallocated buffers (inputs checked: shapes, NaN/Inf, parameter domains). A new p every call: two "
+          "valid vectors alternate. pin.aba: Pinocchio's C++ ABA from Python (numpy -> Eigen included).")
+    print_targets(results)
 
 
 if __name__ == "__main__":

@@ -154,13 +154,14 @@ def best(fn, number: int) -> float:
     return min(timeit.repeat(fn, number=number, repeat=5)) / number
 
 
-def c_floor(exe: Path, lib: Path, name: str, vals: list[np.ndarray], calls: int) -> float:
-    """Seconds per call of ``name`` in ``lib`` from a C loop (``bench/c_floor.c`` built as ``exe``), best of 3."""
+def c_floor(exe: Path, lib: Path, name: str, vals: list[np.ndarray], calls: int, repeats: int = 1) -> float:
+    """Seconds per call of ``name`` in ``lib`` from a C loop (``bench/c_floor.c`` built as ``exe``): best of 3
+    runs, each the best of ``repeats`` loops of ``calls`` calls."""
     if not exe.exists():
         subprocess.run(["gcc", "-O2", "-o", str(exe), str(REPO / "bench" / "c_floor.c"), "-ldl"], check=True)
     data = " ".join(f"{x:.17g}" for v in vals for x in np.ravel(v))
-    runs = [subprocess.run([str(exe), str(lib), name, str(calls)], input=data, capture_output=True, text=True,
-                           check=True) for _ in range(3)]
+    runs = [subprocess.run([str(exe), str(lib), name, str(calls), str(repeats)], input=data, capture_output=True,
+                           text=True, check=True) for _ in range(3)]
     return min(float(r.stdout.split()[0]) for r in runs) * 1e-9  # best of 3, as timeit's best of 5
 
 

@@ -196,6 +196,8 @@ class GeneratedModel:
             if check:
                 self.check_params(vec)
             return vec
+        if np.iscomplexobj(p):
+            raise ValueError(f"model {self.name!r}: the parameter vector is complex; parameters are real")
         vec = np.asarray(p, dtype=float)
         if vec.shape != self.params.shape:
             raise ValueError(f"model {self.name!r}: parameter vector must have shape {self.params.shape} "
@@ -305,14 +307,15 @@ class GeneratedFunction:
         self._sig_shapes = self._flat_shapes[:self._nsig]
         self._sigbufs = self._inbufs[:self._nsig]
         self._sigbuf = self._inall[:sum(s[0] for s in self._sig_shapes)]  # the signals lead, p is last
-        self._pbuf = self._inbufs[-1] if self._has_p else None
-        self._pshape = self._flat_shapes[-1] if self._has_p else None
-        # the fast path: memoryviews of the signal buffers (none when a signal is a matrix: those
-        # arrive row-major and are transposed on the slow path)
-        self._sigviews = [memoryview(b) for b in self._sigbufs] if all(c == 1 for _, c in self.in_shapes) else None
+        self._pbuf = self._inbufs[-1] if self._has_p else np.zeros(0)
+        self._pshape = self._pbuf.shape
+        # the fast path copies through memoryviews of the signal buffers; not when a signal is a
+        # matrix (those arrive row-major and are transposed on the slow path)
+        self._fast = all(c == 1 for _, c in self.in_shapes)
+        self._sigviews = [b.data for b in self._sigbufs]
         self._signals_finite = _finiteness_test(self._sigbuf)
-        self._params_finite = _finiteness_test(self._pbuf) if self._has_p else None
-        self._out0 = self._outbufs[0] if self._outbufs else None
+        self._params_finite = _finiteness_test(self._pbuf)
+        self._out0 = self._outbufs[0] if self._outbufs else np.zeros(0)  # the one vector output, when so
 
     @property
     def sx(self) -> ca.Function:
@@ -367,7 +370,7 @@ class GeneratedFunction:
         lock = self._lock
         lock.acquire()  # (cheaper than a with-block)
         try:
-            if self._sigviews is None or not self._fill_fast(args, p):
+            if not self._fast or not self._fill_fast(args, p):
                 self._fill(args, p)
             self._eval()
             if self._one_vector:
@@ -431,7 +434,9 @@ class GeneratedFunction:
                     checked = False
                 else:
                     bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
-        if not math.isfinite(np.add.reduce(self._inall)):
+        with np.errstate(over="ignore"):  # a sum that overflows is looked at entry by entry
+            total = np.add.reduce(self._inall)
+        if not math.isfinite(total):
             self._report_nonfinite()
         if not checked:
             self._check_domain()
@@ -446,7 +451,7 @@ class GeneratedFunction:
             dom = self.model._domain
             self._domain_out = [np.zeros(int(np.prod(s))) for s in dom.out_shapes]
             self._domain_buf, self._domain_eval = bind_buffers(dom.casadi, [self._inbufs[-1]], self._domain_out)
-            self._domain_inside = memoryview(self._domain_out[0])  # (indexing gives a float, cheaply)
+            self._domain_inside = self._domain_out[0].data  # (indexing a memoryview gives a float, cheaply)
         self._domain_eval()
         if self._domain_inside[0] != 1.0:
             p = self._inbufs[-1].copy()
@@ -467,7 +472,7 @@ class GeneratedFunction:
         inputs are passed without copies.
         """
         args, p = self._split_p(args, p, self.name + ".batch")
-        if any(np.iscomplexobj(a) for a in args):
+        if any(np.iscomplexobj(a) for a in (*args, p) if not isinstance(a, Mapping)):
             raise ValueError(f"{self.name}.batch: complex input; inputs are real")
         arrays = [np.asarray(a, dtype=float) for a in args]
         p_rows = None
@@ -539,13 +544,13 @@ _FLOAT = np.dtype(float)  # native float64: the one dtype the fast path copies w
 
 
 def _finiteness_test(x: np.ndarray) -> Callable[[], bool]:
-    """A cheap test that the float64 vector ``x`` (a buffer, read at each test) is finite: its
-    sum, for a few entries, else its dot product with itself, whichever costs less. An overflow
-    says no: callers then look entry by entry."""
-    if x.size <= 16:
-        view = memoryview(x)
+    """A cheap, silent test that the float64 vector ``x`` (a buffer, read at each test) is finite:
+    up to some 150 entries, their sum as Python floats (an overflowing sum says no: callers then
+    look entry by entry); beyond, numpy's entrywise test, which costs more for short vectors."""
+    if x.size <= 150:
+        view = x.data
         return lambda: math.isfinite(sum(view))
-    return lambda: math.isfinite(x.dot(x))
+    return lambda: bool(np.isfinite(x).all())
 
 
 def _shape_str(shape: tuple) -> str:
