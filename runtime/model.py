@@ -192,7 +192,8 @@ class GeneratedModel:
                     raise KeyError(f"model {self.name!r} has no parameter {key!r}; parameters: "
                                    f"{', '.join(self.param_names)}")
                 vec[self.param_names.index(key)] = float(val)
-            _finite(vec, f"{self.name}: parameters")
+            if not math.isfinite(sum(vec.data)):  # (cheaper than numpy for a short vector; an overflow is looked at)
+                _finite(vec, f"{self.name}: parameters")
             if check:
                 self.check_params(vec)
             return vec
@@ -202,7 +203,8 @@ class GeneratedModel:
         if vec.shape != self.params.shape:
             raise ValueError(f"model {self.name!r}: parameter vector must have shape {self.params.shape} "
                              f"(in the order {self.param_names}), got {vec.shape}")
-        _finite(vec, f"{self.name}: parameters")
+        if not math.isfinite(sum(vec.data)):
+            _finite(vec, f"{self.name}: parameters")
         if check:
             self.check_params(vec)
         return vec
@@ -382,10 +384,10 @@ class GeneratedFunction:
         return outs[0] if len(outs) == 1 else tuple(outs)
 
     def _fill_fast(self, args: tuple, p: ParamsLike) -> bool:
-        """Fill the input buffers from native float64 arrays of exactly the vector shapes (p None or
-        such a vector), all finite: what most calls pass. False, with nothing raised, otherwise
-        (:meth:`_fill` then converts, checks and names what is wrong). Raises only
-        :class:`ParameterDomainError`.
+        """Fill the input buffers from native float64 arrays of exactly the vector shapes (p None, a
+        dict of overrides or such a vector), all finite: what most calls pass. False, with nothing
+        raised, otherwise (:meth:`_fill` then converts, checks and names what is wrong); raises
+        what :meth:`GeneratedModel.param_vector` raises for a dict, and :class:`ParameterDomainError`.
 
         A memoryview assignment copies only between buffers of one format ('d') and one shape:
         the dtype and shape checks and the copy in one C call.
@@ -402,6 +404,8 @@ class GeneratedFunction:
                 self._pbuf[...] = self.model.params
                 self._pkey = self._default_key
             return True
+        if isinstance(p, Mapping):  # overrides by name: checked (finite, known, inside) as a full vector
+            p = self.model.param_vector(p, check=self._check_p)
         if type(p) is not np.ndarray or p.shape != self._pshape or p.dtype is not _FLOAT:
             return False
         key = p.tobytes()
