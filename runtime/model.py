@@ -404,9 +404,11 @@ class GeneratedFunction:
                 self._pbuf[...] = self.model.params
                 self._pkey = self._default_key
             return True
-        if isinstance(p, Mapping):  # overrides by name: checked (finite, known, inside) as a full vector
-            p = self.model.param_vector(p, check=self._check_p)
-        if type(p) is not np.ndarray or p.shape != self._pshape or p.dtype is not _FLOAT:
+        if type(p) is not np.ndarray:
+            if not isinstance(p, Mapping):
+                return False
+            p = self.model.param_vector(p, check=self._check_p)  # overrides by name: known, finite, inside
+        if p.shape != self._pshape or p.dtype is not _FLOAT:
             return False
         key = p.tobytes()
         if key != self._pkey:  # new parameters: finite, then inside the domains
