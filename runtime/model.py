@@ -11,8 +11,11 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
     qdd = model.forward_dynamics.batch(Q, QD, U)         # (N, n) stacked, one compiled call
 
 Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
-skips CasADi's argument conversion (the bulk of a small call's cost). The compiled shared
-library (``make lib``) is used when present and built from the manifest's C sources.
+skips CasADi's argument conversion (the bulk of a small call's cost). Native float64 vectors of
+the right shapes are copied in as they are; anything else (lists, other dtypes, columns, rows)
+is converted on a slower path; both check shapes, NaN/Inf and the parameter domains with the
+same errors, and the domain check runs only when the parameters' bytes change. The compiled
+shared library (``make lib``) is used when present and built from the manifest's C sources.
 """
 
 from __future__ import annotations
