@@ -9,9 +9,10 @@ same p vector every call, and with a new p every call (the parameter-domain chec
 time); the runtime's call on CasADi's VM; a CasADi Function called with numpy; the runtime's
 batch per sample on both backends; and, for the spatial chains of ``tests/models/chain.py``
 (derived into a temporary folder and compiled as ``make lib`` does), ``pin.aba`` from Python on
-one state. Every time is the best of many short repeats, so that a shared machine's other
-processes count as little as they can. Ratios and differences are against the floor; the last
-table holds the targets. Timings only; nothing here asserts.
+one state. Every time is the best of many short timings, the single-call routes taking
+turns, so that a shared machine's other processes count as little and as alike as they can.
+Ratios and differences are against the floor; the last table holds the targets. Timings only;
+nothing here asserts.
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import itertools  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import timeit  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -32,17 +35,31 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 import runtime  # noqa: E402
-from bench.scaling import c_floor, compile_all  # noqa: E402
+from bench.scaling import c_floor, compile_all, derive_in_subprocess  # noqa: E402
 
 DEFAULT = {"leonard": ["forward_dynamics"], "homer": ["forward_dynamics", "pd_control"], "whipple": ["forward_dynamics"]}
 CHAINS = [6, 12]
 TARGET_OVER_FLOOR, TARGET_HOMER_FD = 1e-6, 2e-6  # seconds: runtime call - floor; HOMER's forward dynamics per call
 
 
-def best(fn, repeat: int = 200, seconds: float = 3e-4) -> float:
-    """Seconds per call of ``fn``: the best of ``repeat`` timings of about ``seconds`` each."""
-    number = max(1, int(seconds / (timeit.timeit(fn, number=20) / 20)))
+def best(fn, repeat: int, seconds: float = 0.0) -> float:
+    """Seconds per call of ``fn``: the best of ``repeat`` timings of about ``seconds`` each (one call at least)."""
+    number = max(1, int(seconds / (timeit.timeit(fn, number=3) / 3)))
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
+
+
+def best_in_turns(routes: dict[str, Callable[[], object]], rounds: int = 300,
+                  seconds: float = 3e-4) -> dict[str, float]:
+    """Seconds per call of every route: timings of about ``seconds`` each, the routes in turn for
+    ``rounds`` rounds, the best per route. Taking turns spreads every route over the whole
+    measurement, so a phase when the machine's other processes share the core slows all alike."""
+    timers = {name: timeit.Timer(fn) for name, fn in routes.items()}
+    numbers = {name: max(1, int(seconds / (t.timeit(20) / 20))) for name, t in timers.items()}
+    out = dict.fromkeys(routes, float("inf"))
+    for _ in range(rounds):
+        for name, t in timers.items():
+            out[name] = min(out[name], t.timeit(numbers[name]) / numbers[name])
+    return out
 
 
 def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
@@ -62,16 +79,20 @@ def sample_inputs(model, fname: str, rng) -> list[np.ndarray]:
     return vals
 
 
-def call_rows(f, vals) -> list[tuple[str, float]]:
-    """The single-call routes of one function (p omitted, the same p, a new p every call)."""
+def call_routes(f, vals) -> dict[str, Callable[[], object]]:
+    """The single-call routes of one function: p omitted, the same p, a new p every call (two valid
+    vectors alternate: each call runs the domain check), a dict of one override."""
     if f.in_names[-1] != "p" or vals[-1].size == 0:  # no parameters (or none left: literals baked in)
-        return [("runtime call", best(lambda: f(*vals)))]
+        return {"runtime call": lambda: f(*vals)}
     sig, pa = vals[:-1], vals[-1]
     pb = pa.copy()
     pb[0] *= 1 + 1e-9  # still inside its domain: every shipped domain is open or closed at 0
-    return [("runtime call, p omitted", best(lambda: f(*sig))),
-            ("runtime call, the same p vector", best(lambda: f(*sig, p=pa))),
-            ("runtime call, a new p every call", best(lambda: (f(*sig, p=pa), f(*sig, p=pb))) / 2)]
+    one = {f.model.param_names[0]: float(pa[0])}
+    alternate = itertools.cycle([pa, pb]).__next__
+    return {"runtime call, p omitted": lambda: f(*sig),
+            "runtime call, the same p vector": lambda: f(*sig, p=pa),
+            "runtime call, a new p every call": lambda: f(*sig, p=alternate()),
+            "runtime call, p a dict of one override": lambda: f(*sig, p=one)}
 
 
 def bench(folder: Path, fname: str, samples: int, exe: Path, pin_n: int | None = None) -> list[tuple[str, float]]:
@@ -79,33 +100,31 @@ def bench(folder: Path, fname: str, samples: int, exe: Path, pin_n: int | None =
     rng = np.random.default_rng(0)
     m_vm = runtime.load(folder.name, root=folder.parent, backend="casadi")
     vals = sample_inputs(m_vm, fname, rng)
-    rows: list[tuple[str, float]] = []
     try:
         m_lib = runtime.load(folder.name, root=folder.parent, backend="lib")
     except runtime.GeneratedModelError:
         print(f"  ({folder.name}: no compiled library: run `make lib` for the compiled rows)")
         m_lib = None
-    if m_lib is not None:
-        rows.append(("floor: generated C in a C loop",
-                     c_floor(exe, folder / f"lib{m_lib.name}.so", fname, vals, 2000, 100)))
-        f_lib = m_lib.function(fname)
-        rows += [(f"{name} (compiled C)", t) for name, t in call_rows(f_lib, vals)]
     f_vm = m_vm.function(fname)
-    rows.append(("runtime call, CasADi VM backend", best(lambda: f_vm(*vals))))
-    rows.append(("CasADi Function called with numpy", best(lambda: f_vm.casadi(*vals), repeat=20)))
+    routes = {} if m_lib is None else {f"{name} (compiled C)": fn
+                                       for name, fn in call_routes(m_lib.function(fname), vals).items()}
+    routes["runtime call, CasADi VM backend"] = lambda: f_vm(*vals)
+    if pin_n is not None:
+        routes["pin.aba from Python, one state"] = pin_aba(pin_n, vals)
+    rows = list(best_in_turns(routes).items())
+    rows.append(("CasADi Function called with numpy", best(lambda: f_vm.casadi(*vals), repeat=200)))
     stacked = [np.tile(v, (samples, 1)) for v in vals]
     if m_lib is not None:
-        rows.append((f"runtime batch per sample, compiled C (N={samples})",
-                     best(lambda: f_lib.batch(*stacked), repeat=5, seconds=0) / samples))
-    rows.append((f"runtime batch per sample, CasADi VM (N={samples})",
-                 best(lambda: f_vm.batch(*stacked), repeat=3, seconds=0) / samples))
-    if pin_n is not None:
-        rows.append(("pin.aba from Python, one state", pin_aba(pin_n, vals)))
+        f_lib = m_lib.function(fname)
+        rows.append((f"runtime batch per sample, compiled C (N={samples})", best(lambda: f_lib.batch(*stacked), 5) / samples))
+        rows.insert(0, ("floor: generated C in a C loop",
+                        c_floor(exe, folder / f"lib{m_lib.name}.so", fname, vals, 2000, 100)))
+    rows.append((f"runtime batch per sample, CasADi VM (N={samples})", best(lambda: f_vm.batch(*stacked), 3) / samples))
     return rows
 
 
-def pin_aba(n: int, vals: list[np.ndarray]) -> float:
-    """Seconds per ``pin.aba`` call on the n-link chain (the same links, built by the oracle)."""
+def pin_aba(n: int, vals: list[np.ndarray]) -> Callable[[], object]:
+    """A ``pin.aba`` call on the n-link chain (the same links, built by the oracle) at the state ``vals``."""
     import pinocchio as pin
 
     from tests.oracles.pinocchio_chain import pinocchio_model
@@ -113,21 +132,24 @@ def pin_aba(n: int, vals: list[np.ndarray]) -> float:
     model = pinocchio_model(n)
     data = model.createData()
     q, qd, tau = vals[:3]
-    return best(lambda: pin.aba(model, data, q, qd, tau))
+    return lambda: pin.aba(model, data, q, qd, tau)
 
 
-def derive_chains(sizes: list[int], out: Path) -> list[Path]:
-    """The chains derived and written into ``out`` and compiled (``make lib``); [] when that fails."""
-    from derive.emit import write
-    from derive.pipeline import derive
-    from tests.models.chain import build
-
-    folders = []
+def derive_chains(sizes: list[int], out: Path) -> dict[int, Path]:
+    """The chains derived and written into ``out`` (each in a fresh interpreter, so that this
+    process times calls without SymPy's heap) and compiled (``make lib``); the ones that failed
+    are left out with a message."""
+    folders = {}
     for n in sizes:
         print(f"chain n={n}: deriving ...", file=sys.stderr, flush=True)
-        folders.append(write(derive(build(n)), out))
-    print("compiling the chains (make lib) ...", file=sys.stderr, flush=True)
-    compile_all(folders[0], timeout=600)
+        r = derive_in_subprocess(n, out, timeout=600, memory_gb=6)
+        if "failed" in r:
+            print(f"  chain n={n}: {r['failed']}", file=sys.stderr)
+        else:
+            folders[n] = Path(r["folder"])
+    if folders:
+        print("compiling the chains (make lib) ...", file=sys.stderr, flush=True)
+        compile_all(next(iter(folders.values())), timeout=600)
     return folders
 
 
@@ -151,7 +173,7 @@ def print_targets(results: dict[str, list[tuple[str, float]]]) -> None:
         t = dict(rows)
         floor = t.get("floor: generated C in a C loop")
         calls = {name: v for name, v in t.items() if name.startswith("runtime call") and "compiled" in name
-                 and "new p" not in name}
+                 and "new p" not in name and "dict" not in name}
         if floor is None or not calls:
             print(f"| {title}: runtime call - floor <= 1 us | not measured (no library) | - |")
             continue
@@ -177,7 +199,7 @@ def main() -> None:
         for mname in models:
             for fname in args.function or DEFAULT.get(mname, ["forward_dynamics"]):
                 results[f"{mname}.{fname}"] = bench(REPO / "generated" / mname, fname, args.samples, exe)
-        for n, folder in zip(args.chains, derive_chains(args.chains, Path(tmp)) if args.chains else []):
+        for n, folder in derive_chains(args.chains, Path(tmp)).items():
             results[f"chain n={n}.forward_dynamics"] = bench(folder, "forward_dynamics", args.samples, exe, n)
     for title, rows in results.items():
         print_table(title, rows)
