@@ -48,7 +48,7 @@ def best(fn, repeat: int, seconds: float = 0.0) -> float:
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
 
 
-def best_in_turns(routes: dict[str, Callable[[], object]], rounds: int = 300,
+def best_in_turns(routes: dict[str, Callable[[], object]], rounds: int = 1000,
                   seconds: float = 3e-4) -> dict[str, float]:
     """Seconds per call of every route: timings of about ``seconds`` each, the routes in turn for
     ``rounds`` rounds, the best per route. Taking turns spreads every route over the whole
