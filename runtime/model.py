@@ -12,9 +12,12 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
     qdd = model.forward_dynamics.batch(Q, QD, U)         # (N, n) stacked, one compiled call
 
 Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
-skips CasADi's argument conversion (the bulk of a small call's cost). The compiled shared
-library (``eomc build FOLDER``, ``make lib`` for generated/) is used when present and built
-from the manifest's C sources.
+skips CasADi's argument conversion (the bulk of a small call's cost). Native float64 vectors of
+the right shapes are copied in as they are; anything else (lists, other dtypes, columns, rows)
+is converted on a slower path; both check shapes, NaN/Inf and the parameter domains with the
+same errors, and the domain check runs only when the parameters' bytes change. The compiled
+shared library (``eomc build FOLDER``, ``make lib`` for generated/) is used when present and
+built from the manifest's C sources.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import os
 import shlex
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -244,7 +247,9 @@ class GeneratedModel:
     def __getattr__(self, name: str) -> GeneratedFunction:
         if name.startswith("_"):
             raise AttributeError(name)
-        return self.function(name)
+        fn = self.function(name)
+        self.__dict__[name] = fn  # found directly from now on: __getattr__ runs after a failed lookup
+        return fn
 
     def __dir__(self):
         return list(super().__dir__()) + list(self._functions)
@@ -265,15 +270,19 @@ class GeneratedModel:
                     raise KeyError(f"model {self.name!r} has no parameter {key!r}; parameters: "
                                    f"{', '.join(self.param_names)}")
                 vec[self.param_names.index(key)] = float(val)
-            _finite(vec, f"{self.name}: parameters")
+            if not math.isfinite(sum(vec.data)):  # (cheaper than numpy for a short vector; an overflow is looked at)
+                _finite(vec, f"{self.name}: parameters")
             if check:
                 self.check_params(vec)
             return vec
+        if np.iscomplexobj(p):
+            raise ValueError(f"model {self.name!r}: the parameter vector is complex; parameters are real")
         vec = np.asarray(p, dtype=float)
         if vec.shape != self.params.shape:
             raise ValueError(f"model {self.name!r}: parameter vector must have shape {self.params.shape} "
                              f"(in the order {self.param_names}), got {vec.shape}")
-        _finite(vec, f"{self.name}: parameters")
+        if not math.isfinite(sum(vec.data)):
+            _finite(vec, f"{self.name}: parameters")
         if check:
             self.check_params(vec)
         return vec
@@ -290,6 +299,7 @@ class GeneratedModel:
         f = self._domain
         with f._lock:
             f._inbufs[0][:] = p
+            f._pkey = None
             f._eval()
             inside = f._outbufs[0][0] == 1.0
         if not inside:
@@ -366,14 +376,26 @@ class GeneratedFunction:
         self._maps: dict[tuple, tuple] = {}
         self._nsig = len(self.in_names) - self._has_p
         self._one_vector = len(self.out_shapes) == 1 and self.out_shapes[0][1] == 1 and not self.out_scalar[0]
-        self._p_custom = True  # parameter buffer not yet filled
         self._check_p = self._has_p and self.name != DOMAIN_FUNCTION
-        self._p_ok = b""  # bytes of the last parameter vector in the buffer that passed the domain check
+        # bytes of the parameter buffer when they are known finite and inside the domains (None: unknown);
+        # the defaults' own bytes object when it holds the defaults
+        self._default_key = model.params.tobytes()
+        self._pkey: bytes | None = None
         self._domain_eval: Any = None  # the domain function bound to this function's parameter buffer
         self._sx: ca.Function | None = None
         self._lock = threading.Lock()  # the buffers are shared: one call at a time per function
         self._sig_shapes = self._flat_shapes[:self._nsig]
+        self._sigbufs = self._inbufs[:self._nsig]
         self._sigbuf = self._inall[:sum(s[0] for s in self._sig_shapes)]  # the signals lead, p is last
+        self._pbuf = self._inbufs[-1] if self._has_p else np.zeros(0)
+        self._pshape = self._pbuf.shape
+        # the fast path copies through memoryviews of the signal buffers; not when a signal is a
+        # matrix (those arrive row-major and are transposed on the slow path)
+        self._fast = all(c == 1 for _, c in self.in_shapes)
+        self._sigviews = [b.data for b in self._sigbufs]
+        self._signals_finite = _finiteness_test(self._sigbuf)
+        self._params_finite = _finiteness_test(self._pbuf)
+        self._out0 = self._outbufs[0] if self._outbufs else np.zeros(0)  # the one vector output, when so
 
     @property
     def sx(self) -> ca.Function:
@@ -418,52 +440,106 @@ class GeneratedFunction:
     def __call__(self, *args, p: ParamsLike = None):
         """Evaluate once. Vectors come back 1-D, matrices 2-D, scalars as float; several outputs as a tuple.
 
+        Outputs are fresh arrays: a result kept by the caller is never overwritten by a later call.
         Thread-safe: the preallocated buffers are shared, so calls of one function are serialized.
         """
-        if len(args) != self._nsig:
-            args, p = self._split_p(args, p, self.name)
-        bufs, shapes = self._inbufs, self._flat_shapes
-        with self._lock:
-            try:  # fast path: 1-D float arrays of the right sizes, one copy into the signal buffer
-                if [a.shape for a in args] != self._sig_shapes:
-                    raise ValueError
-                np.concatenate(args, out=self._sigbuf, casting="same_kind")  # refuses complex
-            except (AttributeError, TypeError, ValueError):
-                for k, (buf, a) in enumerate(zip(bufs, args)):
-                    buf[:] = self._slow_input(a, k)
-            if self._has_p:
-                if p is None:
-                    if self._p_custom:  # the buffer holds defaults unless the last call overrode them
-                        bufs[-1][:] = self.model.params
-                        self._p_custom = False
-                else:  # a full vector goes straight in (the reduction below checks it is finite)
-                    if type(p) is np.ndarray and p.shape == shapes[-1] and p.dtype.kind != "c":
-                        bufs[-1][:] = p
-                    else:
-                        bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
-                    self._p_custom = True
-            if not math.isfinite(np.add.reduce(self._inall)):
-                self._report_nonfinite()
-            if self._check_p and p is not None and bufs[-1].tobytes() != self._p_ok:
-                self._check_domain()
+        n = self._nsig
+        if len(args) != n:
+            args, p = (args[:n], args[n]) if len(args) == n + 1 and p is None and self._has_p \
+                else self._split_p(args, p, self.name)
+        lock = self._lock
+        lock.acquire()  # (cheaper than a with-block)
+        try:
+            if not self._fast or not self._fill_fast(args, p):
+                self._fill(args, p)
             self._eval()
             if self._one_vector:
-                return self._outbufs[0].copy()
+                return self._out0.copy()
             outs = [float(b[0]) if sc else _shape_out(b, s)
                     for b, s, sc in zip(self._outbufs, self.out_shapes, self.out_scalar)]
+        finally:
+            lock.release()
         return outs[0] if len(outs) == 1 else tuple(outs)
+
+    def _fill_fast(self, args: tuple, p: ParamsLike) -> bool:
+        """Fill the input buffers from native float64 arrays of exactly the vector shapes (p None, a
+        dict of overrides or such a vector), all finite: what most calls pass. False, with nothing
+        raised, otherwise (:meth:`_fill` then converts, checks and names what is wrong); raises
+        what :meth:`GeneratedModel.param_vector` raises for a dict, and :class:`ParameterDomainError`.
+
+        A memoryview assignment copies only between buffers of one format ('d') and one shape:
+        the dtype and shape checks and the copy in one C call.
+        """
+        try:
+            for view, a in zip(self._sigviews, args):
+                view[:] = a
+        except (TypeError, ValueError):  # not a buffer, or another format or shape
+            return False
+        if not self._signals_finite():
+            return False
+        if p is None:
+            if self._pkey is not self._default_key:
+                self._pbuf[...] = self.model.params
+                self._pkey = self._default_key
+            return True
+        if type(p) is not np.ndarray:
+            if not isinstance(p, Mapping):
+                return False
+            p = self.model.param_vector(p, check=self._check_p)  # overrides by name: known, finite, inside
+        if p.shape != self._pshape or p.dtype is not _FLOAT:
+            return False
+        key = p.tobytes()
+        if key != self._pkey:  # new parameters: finite, then inside the domains
+            self._pkey = None
+            self._pbuf[...] = p
+            if not self._params_finite():
+                return False
+            self._check_domain()
+            self._pkey = key
+        return True
+
+    def _fill(self, args: tuple, p: ParamsLike) -> None:
+        """Any accepted input (lists, other dtypes, (n, 1) columns, row-major matrices, dicts of
+        parameters): converted, shape-checked, checked finite and the parameters checked against
+        their domains, each with a clear error."""
+        bufs = self._inbufs
+        for k, (buf, a) in enumerate(zip(bufs, args)):
+            buf[:] = self._slow_input(a, k)
+        checked = True  # the parameter buffer holds parameters known inside the domains
+        if self._has_p:
+            if p is None:
+                if self._pkey is not self._default_key:
+                    bufs[-1][:] = self.model.params
+                    self._pkey = self._default_key
+            else:
+                self._pkey = None
+                if type(p) is np.ndarray and p.shape == self._pshape and p.dtype.kind != "c":
+                    bufs[-1][:] = p  # a full vector goes straight in (the reduction below checks it is finite)
+                    checked = False
+                else:
+                    bufs[-1][:] = self.model.param_vector(p, check=self._check_p)
+        with np.errstate(over="ignore"):  # a sum that overflows is looked at entry by entry
+            total = np.add.reduce(self._inall)
+        if not math.isfinite(total):
+            self._report_nonfinite()
+        if not checked:
+            self._check_domain()
+        if self._has_p and self._pkey is None:
+            self._pkey = bufs[-1].tobytes()
 
     def _check_domain(self) -> None:
         """The domain check of the parameter buffer, in place: the domain function reads it directly."""
+        if not self._check_p:
+            return
         if self._domain_eval is None:
             dom = self.model._domain
             self._domain_out = [np.zeros(int(np.prod(s))) for s in dom.out_shapes]
             self._domain_buf, self._domain_eval = bind_buffers(dom.casadi, [self._inbufs[-1]], self._domain_out)
+            self._domain_inside = self._domain_out[0].data  # (indexing a memoryview gives a float, cheaply)
         self._domain_eval()
-        if self._domain_out[0][0] != 1.0:
+        if self._domain_inside[0] != 1.0:
             p = self._inbufs[-1].copy()
             raise ParameterDomainError(f"model {self.model.name!r}: {self.model.domain_violations(p)}")
-        self._p_ok = self._inbufs[-1].tobytes()
 
     def _report_nonfinite(self) -> None:
         """Name the non-finite input; a sum that merely overflowed (all entries finite) is fine."""
@@ -480,7 +556,7 @@ class GeneratedFunction:
         inputs are passed without copies.
         """
         args, p = self._split_p(args, p, self.name + ".batch")
-        if any(np.iscomplexobj(a) for a in args):
+        if any(np.iscomplexobj(a) for a in (*args, p) if not isinstance(a, Mapping)):
             raise ValueError(f"{self.name}.batch: complex input; inputs are real")
         arrays = [np.asarray(a, dtype=float) for a in args]
         p_rows = None
@@ -548,6 +624,19 @@ class GeneratedFunction:
 
 
 # ---- helpers ---------------------------------------------------------------------------
+_FLOAT = np.dtype(float)  # native float64: the one dtype the fast path copies without conversion
+
+
+def _finiteness_test(x: np.ndarray) -> Callable[[], bool]:
+    """A cheap, silent test that the float64 vector ``x`` (a buffer, read at each test) is finite:
+    up to some 150 entries, their sum as Python floats (an overflowing sum says no: callers then
+    look entry by entry); beyond, numpy's entrywise test, which costs more for short vectors."""
+    if x.size <= 150:
+        view = x.data
+        return lambda: math.isfinite(sum(view))
+    return lambda: bool(np.isfinite(x).all())
+
+
 def _shape_str(shape: tuple) -> str:
     return f"({shape[0]},)" if shape[1] == 1 else str(shape)
 
