@@ -447,6 +447,8 @@ class GeneratedFunction:
         if len(args) != n:
             args, p = (args[:n], args[n]) if len(args) == n + 1 and p is None and self._has_p \
                 else self._split_p(args, p, self.name)
+        if p is not None and not self._has_p:
+            raise TypeError(f"{self.model.name}.{self.name}({', '.join(self.in_names)}) takes no parameters p")
         lock = self._lock
         lock.acquire()  # (cheaper than a with-block)
         try:
@@ -477,6 +479,8 @@ class GeneratedFunction:
             return False
         if not self._signals_finite():
             return False
+        if not self._has_p:  # a function of the signals alone (integrate, difference, ...)
+            return p is None
         if p is None:
             if self._pkey is not self._default_key:
                 self._pbuf[...] = self.model.params

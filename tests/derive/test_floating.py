@@ -173,3 +173,10 @@ def test_a_partition_or_a_declared_linearization_of_quaternion_coordinates_is_re
     md.linearization = Linearization(states=[], nominal={})
     with pytest.raises(ModelError, match=r"declared linearization takes plain coordinates .* \['base'\]"):
         run(md, samples=4)
+
+
+def test_functions_without_parameters_refuse_them(generated):
+    ours, _ = generated("free_body")
+    q = np.r_[np.zeros(3), 0, 0, 0, 1, 0, 0, 0, 1]
+    with pytest.raises(TypeError, match=r"free_body.integrate\(q, v, dt\) takes no parameters p"):
+        ours.integrate(q, np.zeros(9), 0.1, p=[9.81])
