@@ -22,6 +22,7 @@ built from the manifest's C sources.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import importlib.util
 import json
@@ -219,6 +220,8 @@ class GeneratedModel:
         self.params.setflags(write=False)
         self.param_domains: dict[str, str] = {p["name"]: p["domain"] for p in self.manifest["parameters"]}
         self.backend = _choose_backend(self.folder, self.manifest, backend)
+        # the library once more through ctypes: its C functions for the single-call path in C
+        self._library = ctypes.CDLL(str(self.folder / f"lib{self.name}.so")) if self.backend == "lib" else None
         self._functions: dict[str, GeneratedFunction] = {}
         for entry in self.manifest["functions"]:
             self._functions[entry["name"]] = GeneratedFunction(self, entry, self._load_function(entry))
@@ -396,6 +399,12 @@ class GeneratedFunction:
         self._signals_finite = _finiteness_test(self._sigbuf)
         self._params_finite = _finiteness_test(self._pbuf)
         self._out0 = self._outbufs[0] if self._outbufs else np.zeros(0)  # the one vector output, when so
+        self._caller: Any = None  # the single-call path in C (runtime.fastcall), on a compiled library
+        if model._library is not None and self._fast:
+            from runtime import fastcall
+
+            self._caller = fastcall.caller(model._library, self.name, sizes[:self._nsig], self._has_p, model.params,
+                                           [(s[0], s[1]) for s in self.out_shapes], self.out_scalar)
 
     @property
     def sx(self) -> ca.Function:
@@ -443,6 +452,11 @@ class GeneratedFunction:
         Outputs are fresh arrays: a result kept by the caller is never overwritten by a later call.
         Thread-safe: the preallocated buffers are shared, so calls of one function are serialized.
         """
+        c = self._caller
+        if c is not None:  # the C path first: plain vectors, known parameters
+            out = c.call(args, p)
+            if out is not NotImplemented:
+                return out
         n = self._nsig
         if len(args) != n:
             args, p = (args[:n], args[n]) if len(args) == n + 1 and p is None and self._has_p \
@@ -455,6 +469,8 @@ class GeneratedFunction:
             if not self._fast or not self._fill_fast(args, p):
                 self._fill(args, p)
             self._eval()
+            if c is not None and type(p) is np.ndarray:
+                c.accept(p)  # checked here: the C path may take these parameters next time
             if self._one_vector:
                 return self._out0.copy()
             outs = [float(b[0]) if sc else _shape_out(b, s)

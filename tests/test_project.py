@@ -285,6 +285,7 @@ import runtime
 assert runtime.__file__.startswith(sys.prefix), runtime.__file__  # the installed package, not the repository
 lib, cas = runtime.load("gen/mymodel"), runtime.load("gen/mymodel", backend="casadi")
 assert (lib.backend, cas.backend) == ("lib", "casadi")
+assert lib.forward_dynamics._caller is not None  # the C call path, built from the wheel's fastcall.c
 rng = np.random.default_rng(0)
 for _ in range(5):
     q, qd, u = rng.normal(size=3), rng.normal(size=3), rng.normal(size=2)

@@ -3,8 +3,10 @@ slow one; both give CasADi's own numbers, fresh outputs, and the same errors, on
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -245,3 +247,30 @@ def test_non_finite_inputs_are_named_silently_on_long_buffers(backend):
                 with pytest.raises(ValueError, match=rf"input '{name}' contains NaN or Inf"):
                     f(*broken)
     np.testing.assert_array_equal(f(*args), _casadi_reference(f, args + [f.model.params])[0])
+
+
+def test_the_c_path_serves_plain_calls_on_the_library(tmp_path):
+    """On a compiled library the plain calls go through the C caller (runtime.fastcall): the same
+    bits as the Python path (given a list, which the C path declines), parameters taken without a
+    check only when they are the bytes last checked; EOMC_NO_FASTCALL=1 switches it off."""
+    model = _lib_model("homer", tmp_path)
+    f = model.forward_dynamics
+    assert f._caller is not None
+    rng = np.random.default_rng(7)
+    q, qd, u = (rng.normal(size=6) for _ in range(3))
+    p = model.params * 1.01
+    assert f._caller.call((q, qd, u), None) is not NotImplemented  # the defaults: served in C
+    assert f._caller.call((q, qd, u), p) is NotImplemented  # unchecked parameters: declined
+    np.testing.assert_array_equal(f(q, qd, u, p), f(list(q), list(qd), list(u), list(p)))
+    assert f._caller.call((q, qd, u, p), None) is not NotImplemented  # now checked: served, p positional too
+    np.testing.assert_array_equal(f(q, qd, u, p), f(list(q), list(qd), list(u), list(p)))
+    p[0] = -1.0  # changed in place: declined, then the domain check raises
+    with pytest.raises(ParameterDomainError):
+        f(q, qd, u, p)
+    for bad in (np.r_[q[:5], np.nan], q.astype(np.float32), q[::-1][::-1].reshape(6, 1), q[:5]):
+        assert f._caller.call((bad, qd, u), None) is NotImplemented
+    code = (f"import runtime; f = runtime.load('homer', root={str(model.folder.parent)!r}, backend='lib')"
+            ".forward_dynamics; print(f._caller is None)")
+    off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                         env={**os.environ, "EOMC_NO_FASTCALL": "1"})
+    assert off.stdout.strip() == "True", off.stderr
