@@ -11,7 +11,9 @@ returns a :class:`GeneratedModel` whose methods are the generated functions::
     F, G = model.linear_model()                          # several outputs: a tuple
     qdd = model.forward_dynamics.batch(Q, QD, U)         # (N, n) stacked, one compiled call
 
-Single calls go through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
+On a compiled library, a call of float64 vectors with the default parameters (or the last ones
+checked) goes straight to the C function through :mod:`runtime.fastcall`. Other single calls go
+through CasADi's ``Function.buffer()`` with preallocated numpy arrays, which
 skips CasADi's argument conversion (the bulk of a small call's cost). Native float64 vectors of
 the right shapes are copied in as they are; anything else (lists, other dtypes, columns, rows)
 is converted on a slower path; both check shapes, NaN/Inf and the parameter domains with the
