@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 DEFAULT_TOL = 1e-10
 EPS = float(np.finfo(float).eps)
+ALLOWANCE_CAP = 1e3  # at most this factor over tol for a method whose system is ill-conditioned
 
 
 class CrossCheckError(ModelError):
@@ -102,12 +103,13 @@ def _allowances(model: Model, eqs: Equations, states: list[dict], u_values: list
     """Per sample, ``max(1, N eps kappa / tol)`` of a method's system matrix (size N, condition number
     kappa): a stable solution is accurate to about ``N eps kappa``, so that method's residuals are
     divided by it (a pair's by the larger of the two) and an ill-conditioned system (Newton-Euler's
-    reactions of a robot standing on its feet) does not fail a right model."""
+    reactions of a robot standing on its feet) does not fail a right model. The allowance is capped
+    (``ALLOWANCE_CAP``): a near-singular system never excuses more than that factor."""
     f = system_function(eqs, signals)
     out = []
     for s, u in zip(states, u_values):
         K, _ = f(s["q"], s["qd"], u, [s["p"][p] for p in model.param_symbols])
-        out.append(max(1.0, K.shape[0] * EPS * np.linalg.cond(K) / tol))
+        out.append(min(ALLOWANCE_CAP, max(1.0, K.shape[0] * EPS * np.linalg.cond(K) / tol)))
     return out
 
 

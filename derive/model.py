@@ -547,6 +547,9 @@ class Model:
         (ReferenceFrame, Point)
             The child's frame and origin; declare the child body relative to them.
         """
+        if parent != GROUND and (frame is None or point is None):
+            raise ModelError(f"model {self.name!r}: free joint {name!r} on body {parent!r} needs the frame and point "
+                             "fixed in that body its coordinates are measured in")
         frame = frame if frame is not None else self.inertial
         point = point if point is not None else self.origin
         assert point is not None  # the inertial frame declares the origin

@@ -51,7 +51,10 @@ static int Caller_init(Caller *self, PyObject *args, PyObject *kw) {
     unsigned long long fptr; PyObject *sig, *outs, *pdef; int has_p; long long sz_arg, sz_res, sz_iw, sz_w;
     if (!PyArg_ParseTuple(args, "KOpOOLLLL", &fptr, &sig, &has_p, &pdef, &outs, &sz_arg, &sz_res, &sz_iw, &sz_w))
         return -1;
-    self->fn = (casadi_fn)(uintptr_t)fptr;
+    if (self->fn != NULL || !PyTuple_Check(sig) || !PyTuple_Check(outs) || fptr == 0) {
+        PyErr_SetString(PyExc_TypeError, "Caller(function address, signal sizes, has_p, defaults, outputs, work sizes), once");
+        return -1;
+    }
     self->n_sig = (int)PyTuple_Size(sig);
     self->sig_size = PyMem_Calloc(self->n_sig + 1, sizeof(Py_ssize_t));
     for (int i = 0; i < self->n_sig; i++) self->sig_size[i] = PyLong_AsSsize_t(PyTuple_GetItem(sig, i));
@@ -79,13 +82,20 @@ static int Caller_init(Caller *self, PyObject *args, PyObject *kw) {
     self->res = PyMem_Calloc(sz_res + 1, sizeof(double *));
     self->iw = PyMem_Calloc(sz_iw + 1, sizeof(casadi_int));
     self->w = PyMem_Calloc(sz_w + 1, sizeof(double));
+    if (PyErr_Occurred()) return -1;
+    if (!self->sig_size || !self->out_rows || !self->out_cols || !self->out_scalar || !self->arg || !self->res ||
+        !self->iw || !self->w || (has_p && (!self->p_default || !self->p_checked))) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->fn = (casadi_fn)(uintptr_t)fptr;  /* set last: a Caller that failed to initialise never calls */
     return 0;
 }
 
 /* call(args_tuple, p) -> outputs (p may also end the tuple), or NotImplemented when an input is not a plain finite float64 vector
    or p is neither None nor the last parameters the caller accepted */
 static PyObject *Caller_call(Caller *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 2 || !PyTuple_Check(args[0])) Py_RETURN_NOTIMPLEMENTED;
+    if (self->fn == NULL || nargs != 2 || !PyTuple_Check(args[0])) Py_RETURN_NOTIMPLEMENTED;
     PyObject *tup = args[0], *p = args[1];
     Py_ssize_t given = PyTuple_GET_SIZE(tup);
     if (given == self->n_sig + 1 && self->has_p && p == Py_None) p = PyTuple_GET_ITEM(tup, self->n_sig);  /* p positional */
@@ -120,9 +130,15 @@ static PyObject *Caller_call(Caller *self, PyObject *const *args, Py_ssize_t nar
         PyErr_SetString(PyExc_RuntimeError, "the compiled function failed");
         return NULL;
     }
-    for (int i = 0; i < self->n_out; i++) if (self->out_scalar[i]) outs[i] = PyFloat_FromDouble(scal[i]);
+    int failed = 0;
+    for (int i = 0; i < self->n_out; i++)
+        if (self->out_scalar[i] && !(outs[i] = PyFloat_FromDouble(scal[i]))) failed = 1;
+    PyObject *t = failed || self->n_out == 1 ? NULL : PyTuple_New(self->n_out);
+    if (failed || (self->n_out > 1 && !t)) {
+        for (int j = 0; j < self->n_out; j++) Py_XDECREF(outs[j]);
+        return NULL;
+    }
     if (self->n_out == 1) return outs[0];
-    PyObject *t = PyTuple_New(self->n_out);
     for (int i = 0; i < self->n_out; i++) PyTuple_SET_ITEM(t, i, outs[i]);
     return t;
 }
@@ -151,7 +167,12 @@ PyMODINIT_FUNC PyInit_eomc_fastcall(void) {
     import_array();
     if (PyType_Ready(&CallerType) < 0) return NULL;
     PyObject *m = PyModule_Create(&mod);
+    if (!m) return NULL;
     Py_INCREF(&CallerType);
-    PyModule_AddObject(m, "Caller", (PyObject *)&CallerType);
+    if (PyModule_AddObject(m, "Caller", (PyObject *)&CallerType) < 0) {
+        Py_DECREF(&CallerType);
+        Py_DECREF(m);
+        return NULL;
+    }
     return m;
 }

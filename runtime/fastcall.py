@@ -89,7 +89,10 @@ def caller(library: ctypes.CDLL, name: str, signal_sizes: list[int], has_p: bool
     ext = extension()
     if ext is None or any(r * c == 0 for r, c in out_shapes) or len(out_shapes) > 16:
         return None
-    fn, work = getattr(library, name), getattr(library, f"{name}_work")
+    try:
+        fn, work = getattr(library, name), getattr(library, f"{name}_work")
+    except AttributeError:  # not in this library: the Python path serves the function
+        return None
     sizes = [ctypes.c_longlong() for _ in range(4)]
     if work(*[ctypes.byref(s) for s in sizes]) != 0:
         return None

@@ -471,8 +471,8 @@ class GeneratedFunction:
             if not self._fast or not self._fill_fast(args, p):
                 self._fill(args, p)
             self._eval()
-            if c is not None and type(p) is np.ndarray:
-                c.accept(p)  # checked here: the C path may take these parameters next time
+            if c is not None and type(p) is np.ndarray and self._pkey is not None:
+                c.accept(self._pbuf)  # the copy checked here: the C path may take these parameters next time
             if self._one_vector:
                 return self._out0.copy()
             outs = [float(b[0]) if sc else _shape_out(b, s)
@@ -510,10 +510,10 @@ class GeneratedFunction:
             p = self.model.param_vector(p, check=self._check_p)  # overrides by name: known, finite, inside
         if p.shape != self._pshape or p.dtype is not _FLOAT:
             return False
-        key = p.tobytes()
+        self._pbuf[...] = p  # copied once: the check, the key and the evaluation all read this copy
+        key = self._pbuf.tobytes()
         if key != self._pkey:  # new parameters: finite, then inside the domains
             self._pkey = None
-            self._pbuf[...] = p
             if not self._params_finite():
                 return False
             self._check_domain()

@@ -383,7 +383,7 @@ class ConstrainedPlant:
         assert br is not None and integrate is not None  # models with configuration groups only
         ks: list = []
         accs: list = []
-        theta = ca.DM.zeros(self.n_v) if isinstance(z, ca.DM) else ca.SX.zeros(self.n_v)
+        theta = ca.DM.zeros(self.n_v)  # (combines with SX, MX or DM states)
         for c, prev in ((0.0, None), (0.5, 0), (0.5, 1), (1.0, 2)):
             if prev is not None:
                 theta = c * h * ks[prev]

@@ -68,7 +68,8 @@ def state_names(model: GeneratedModel) -> list[str]:
     """Names of the plant state ``z = [q; nu]``: the coordinates, then the independent speeds."""
     pl = ConstrainedPlant(model)
     coords = list(model.manifest["coordinates"])
-    return coords + [coords[i] + "_d" for i in pl.independent]
+    speeds = list(model.manifest.get("speeds") or [c + "_d" for c in coords])
+    return coords + [speeds[i] for i in pl.independent]
 
 
 def error_names(model: GeneratedModel) -> list[str]:

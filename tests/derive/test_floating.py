@@ -180,3 +180,11 @@ def test_functions_without_parameters_refuse_them(generated):
     q = np.r_[np.zeros(3), 0, 0, 0, 1, 0, 0, 0, 1]
     with pytest.raises(TypeError, match=r"free_body.integrate\(q, v, dt\) takes no parameters p"):
         ours.integrate(q, np.zeros(9), 0.1, p=[9.81])
+
+
+def test_a_free_joint_on_a_body_needs_its_frame_and_point():
+    from derive.model import ModelError
+
+    md = free_body.build(pendulum=False)
+    with pytest.raises(ModelError, match=r"free joint 'drone' on body 'body' needs the frame and point"):
+        md.free("drone", "drone_body", parent="body")

@@ -16,7 +16,7 @@ import runtime
 from derive.emit import write
 from derive.pipeline import derive
 from runtime.plant import ConstrainedPlant
-from runtime.state_feedback import FeedbackRun, StateFeedbackLoop, error_names, linearize, lqr
+from runtime.state_feedback import FeedbackRun, StateFeedbackLoop, error_names, linearize, lqr, state_names
 from runtime.trim import trim
 from tests.models import quadrotor
 
@@ -35,7 +35,9 @@ def quad(tmp_path_factory):
 def test_hover_and_its_tangent_linearization_in_closed_form(quad):
     model, point = quad
     np.testing.assert_allclose(point.u, 1.2 * 9.81 / 4, rtol=1e-12)
-    assert error_names(model)[:6] == [f"delta_base_{c}" for c in ("vx", "vy", "vz", "wx", "wy", "wz")]
+    speeds = [f"base_{c}" for c in ("vx", "vy", "vz", "wx", "wy", "wz")]
+    assert error_names(model) == [f"delta_{s}" for s in speeds] + speeds
+    assert state_names(model) == model.manifest["coordinates"] + speeds
     F, G = linearize(model, point)
     assert F.shape == (12, 12) and G.shape == (12, 4)
     want = np.zeros((12, 12))
