@@ -58,7 +58,7 @@ from runtime.trim import TrimResult
 from runtime.validation import as_bound, as_gain, as_matrix, as_samples, as_vector
 from runtime.validation import period as check_period
 
-__all__ = ["plant_dynamics", "linearize", "LQRDesign", "lqr", "FeedbackRun", "FeedbackResults", "StateFeedbackLoop",
+__all__ = ["plant_dynamics", "linearize", "LQRDesign", "lqr", "mpc_law", "FeedbackRun", "FeedbackResults", "StateFeedbackLoop",
            "state_names", "error_names"]
 
 Backend = Literal["c", "sx"]
@@ -208,6 +208,55 @@ def lqr(model: GeneratedModel, point: TrimResult, Q: ArrayLike, R: ArrayLike, Ts
     return LQRDesign(K, S, E, Phi, Gamma, point.state(model), point.u.copy(), chosen, Ts)
 
 
+def mpc_law(model: GeneratedModel, design: LQRDesign, Q: ArrayLike, R: ArrayLike, horizon: int,
+            u_min: ArrayLike | None = None, u_max: ArrayLike | None = None) -> ca.Function:
+    """A linear MPC with input bounds as a law of :class:`StateFeedbackLoop`, compiled into the loop.
+
+    On the design's ZOH model (``Phi``, ``Gamma`` over ``design.states``, in the tangent space) over
+    ``horizon`` periods, stage weights ``Q``, ``R`` (as in :func:`lqr`) and the DARE terminal weight
+    ``design.S``: the condensed QP in the input deviations from ``u_ref``, bounded by ``u_min``,
+    ``u_max``, solved to optimality by CasADi's active-set ``qrqp`` (generated as C with the loop, so
+    many runs still go in one compiled call). Without an active bound its first input is the LQR
+    law's. ``theta`` (one entry) is unused.
+
+    Returns
+    -------
+    casadi.Function
+        ``(z, z_ref, u_ref, theta) -> u`` (MX).
+    """
+    pl = ConstrainedPlant(model)
+    names = error_names(model)
+    idx = [names.index(s) for s in design.states]
+    n, n_u, N = len(idx), pl.n_u, int(horizon)
+    if N < 1:
+        raise ValueError(f"mpc_law: horizon must be >= 1, got {horizon!r}")
+    Qm = np.diag(as_vector("mpc_law: Q", Q, n)) if np.ndim(Q) == 1 else as_matrix("mpc_law: Q", Q, rows=n, cols=n)
+    Rm = np.diag(as_vector("mpc_law: R", R, n_u)) if np.ndim(R) == 1 else as_matrix("mpc_law: R", R, rows=n_u, cols=n_u)
+    Phi, Gam = design.Phi, design.Gamma
+    Sx = np.zeros((N * n, n))
+    Su = np.zeros((N * n, N * n_u))
+    A = np.eye(n)
+    for k in range(N):  # x_{k+1} = Phi^(k+1) x_0 + sum_j Phi^(k-j) Gamma du_j
+        A = Phi @ A
+        Sx[k * n:(k + 1) * n] = A
+        for j in range(k + 1):
+            Su[k * n:(k + 1) * n, j * n_u:(j + 1) * n_u] = np.linalg.matrix_power(Phi, k - j) @ Gam
+    Qbar = np.kron(np.eye(N), Qm)
+    Qbar[-n:, -n:] = design.S
+    H = 2 * (Su.T @ Qbar @ Su + np.kron(np.eye(N), Rm))
+    G = 2 * Su.T @ Qbar @ Sx
+    H = (H + H.T) / 2
+    lo = np.tile(as_bound("mpc_law: u_min", u_min, n_u, -np.inf), N)
+    hi = np.tile(as_bound("mpc_law: u_max", u_max, n_u, np.inf), N)
+    solver = ca.conic("mpc_qp", "qrqp", {"h": ca.DM(H).sparsity(), "a": ca.Sparsity(0, N * n_u)},
+                      {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
+    z, zr, ur, th = ca.MX.sym("z", pl.n_z), ca.MX.sym("z_ref", pl.n_z), ca.MX.sym("u_ref", n_u), ca.MX.sym("theta")
+    e = pl.error(z, zr)[idx]
+    U_ref = ca.repmat(ur, N, 1)
+    sol = solver(h=ca.DM(H), g=ca.DM(G) @ e, lbx=ca.DM(lo) - U_ref, ubx=ca.DM(hi) - U_ref)
+    return ca.Function("mpc_law", [z, zr, ur, th], [ur + sol["x"][:n_u]], ["z", "z_ref", "u_ref", "theta"], ["u"])
+
+
 @dataclass(frozen=True)
 class FeedbackRun:
     """One run of :class:`StateFeedbackLoop`.
@@ -335,10 +384,12 @@ class StateFeedbackLoop(CompiledStep):
 
     # ------------------------------------------------------------------ the step
     def _build_step(self) -> ca.Function:
-        """``(x, ref [z_ref; u_ref], noise (n_z,), cfg) -> (x_next, y [z; u; saturated])`` (SX)."""
+        """``(x, ref [z_ref; u_ref], noise (n_z,), cfg) -> (x_next, y [z; u; saturated])`` (SX; MX when
+        the law is not an SX function, e.g. :func:`mpc_law`'s QP solver)."""
         pl, n_z, n_u = self.plant, self.plant.n_z, self.plant.n_u
-        x, ref = ca.SX.sym("x", sum(self._layout().values())), ca.SX.sym("ref", n_z + n_u)
-        w, cfg = ca.SX.sym("noise", pl.n_e), ca.SX.sym("cfg", sum(self._cfg_layout().values()))
+        sym = ca.SX if self.law.is_a("SXFunction") else ca.MX
+        x, ref = sym.sym("x", sum(self._layout().values())), sym.sym("ref", n_z + n_u)
+        w, cfg = sym.sym("noise", pl.n_e), sym.sym("cfg", sum(self._cfg_layout().values()))
         X, C = self._split(x, self._layout()), self._split(cfg, self._cfg_layout())
         z, zr, ur = X["z"], ref[:n_z], ref[n_z:]
         late, buf = delay_line(X["buf"], pl.perturb(z, C["sigma"] * w), C["latency"][0], self.max_latency)

@@ -112,3 +112,40 @@ def test_mpc_in_the_chart_equals_lqr(quad):
                                controller=lambda k, zm: mpc.step(pl.error(zm, design.z0), zero, design.u0))
     lqr_run = loop.simulate(z0, ref, [FeedbackRun(design.K)], Ts=0.01, steps=60, trace=True)
     np.testing.assert_allclose(run.u, lqr_run.trace["u"][0], atol=1e-6)
+
+
+def test_the_mpc_compiled_in_the_loop_equals_osqps(quad):
+    """mpc_law (qrqp, generated as C inside the loop): many bounded runs in one compiled call; its
+    inputs equal the OSQP MPC's (the same QP: ZOH model, DARE terminal weight, input bounds) while a
+    bound is active, and the LQR's while none is."""
+    from runtime.mpc import LTVMPC, MPCSettings
+    from runtime.state_feedback import mpc_law, plant_dynamics
+
+    model, point = quad
+    pl = ConstrainedPlant(model)
+    Qd, Rd = np.r_[np.full(6, 10.0), np.ones(6)], np.full(4, 0.1)
+    design = lqr(model, point, Q=Qd, R=Rd, Ts=0.01)
+    lo, hi = 0.8 * design.u0, 1.25 * design.u0
+    law = mpc_law(model, design, Qd, Rd, horizon=15, u_min=lo, u_max=hi)
+    loop = StateFeedbackLoop(model, law=law, backend="c")
+    ref = np.r_[design.z0, design.u0]
+    z0 = pl.perturb(design.z0, np.r_[0.3, -0.2, 0.1, np.deg2rad(10), 0.0, 0.0, np.zeros(6)])
+    runs = [FeedbackRun(theta=[0.0]), FeedbackRun(theta=[0.0], sigma=1e-3, seed=2, latency_steps=1)]
+    res = loop.simulate(z0, ref, runs, Ts=0.01, steps=300, trace=True)
+    U = res.trace["u"]
+    assert U.min() >= lo.min() - 1e-9 and U.max() <= hi.max() + 1e-9 and res.saturated_fraction.max() == 0
+    assert np.any(np.isclose(U[0], hi) | np.isclose(U[0], lo))  # the bounds are active at the start
+    assert np.linalg.norm(pl.error(res.final[0], design.z0)) < 0.02
+    settings = MPCSettings(horizon=15, Ts=0.01, Q=np.diag(Qd), R=np.diag(Rd), u_min=lo, u_max=hi,
+                           linearize_about="reference", eps_abs=1e-10, eps_rel=1e-10, check_termination=25)
+    osqp = LTVMPC(plant_dynamics(model, about=design.z0), settings)
+    zero = np.zeros(12)
+    py = StateFeedbackLoop(model, backend="sx").simulate_python(
+        z0, ref, FeedbackRun(theta=design.K), Ts=0.01, steps=60,
+        controller=lambda k, z: osqp.step(pl.error(z, design.z0), zero, design.u0))
+    np.testing.assert_allclose(U[0, :60], py.u, atol=1e-5)
+    free = mpc_law(model, design, Qd, Rd, horizon=15)  # no bounds: the LQR law
+    e = np.r_[0.01, -0.02, 0.01, 0.02, 0.0, 0.01, np.zeros(6)]
+    z = pl.perturb(design.z0, e)
+    np.testing.assert_allclose(np.asarray(free(z, design.z0, design.u0, 0.0)).ravel(),
+                               design.u0 - design.K @ pl.error(z, design.z0), atol=1e-9)
