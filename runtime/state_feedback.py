@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -387,7 +387,7 @@ class StateFeedbackLoop(CompiledStep):
         """``(x, ref [z_ref; u_ref], noise (n_z,), cfg) -> (x_next, y [z; u; saturated])`` (SX; MX when
         the law is not an SX function, e.g. :func:`mpc_law`'s QP solver)."""
         pl, n_z, n_u = self.plant, self.plant.n_z, self.plant.n_u
-        sym = ca.SX if self.law.is_a("SXFunction") else ca.MX
+        sym: Any = ca.SX if self.law.is_a("SXFunction") else ca.MX  # (CasADi's stubs type the two apart)
         x, ref = sym.sym("x", sum(self._layout().values())), sym.sym("ref", n_z + n_u)
         w, cfg = sym.sym("noise", pl.n_e), sym.sym("cfg", sum(self._cfg_layout().values()))
         X, C = self._split(x, self._layout()), self._split(cfg, self._cfg_layout())
