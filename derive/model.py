@@ -438,9 +438,7 @@ class Model:
         self.joint(name, parent, child, point, axis=axis)
         if actuated:
             (tau,) = self.input(f"tau_{name}")
-            self.torque(tau * axis, child)
-            if parent != GROUND:
-                self.torque(-tau * axis, parent)
+            self._torque_pair(tau * axis, child, parent)
         return child_frame
 
     def prismatic(self, name: str, parent: str, child: str, frame: ReferenceFrame, point: Point, axis: Vector,
@@ -516,10 +514,7 @@ class Model:
         self.groups.append(CoordinateGroup(name, "quaternion", [qx, qy, qz, qw], [f"{name}_w{c}" for c in "xyz"]))
         if actuated:
             taus = self.input(" ".join(f"tau_{name}_{c}" for c in "xyz"))
-            torque = taus[0] * child_frame.x + taus[1] * child_frame.y + taus[2] * child_frame.z
-            self.torque(torque, child)
-            if parent != GROUND:
-                self.torque(-torque, parent)
+            self._torque_pair(taus[0] * child_frame.x + taus[1] * child_frame.y + taus[2] * child_frame.z, child, parent)
         return child_frame
 
     def free(self, name: str, child: str, frame: ReferenceFrame | None = None, point: Point | None = None,
@@ -582,10 +577,14 @@ class Model:
         self.groups.append(CoordinateGroup(name, "circle", [c, s], [f"{name}_w"]))
         if actuated:
             (tau,) = self.input(f"tau_{name}")
-            self.torque(tau * axis, child)
-            if parent != GROUND:
-                self.torque(-tau * axis, parent)
+            self._torque_pair(tau * axis, child, parent)
         return child_frame
+
+    def _torque_pair(self, torque: Vector, child: str, parent: str) -> None:
+        """A joint's effort: ``torque`` on the child and its reaction on the parent (none on the ground)."""
+        self.torque(torque, child)
+        if parent != GROUND:
+            self.torque(-torque, parent)
 
     def no_slip(self, name: str, point: Point, direction: Vector, body: str, geometric: bool = False) -> None:
         """No velocity of ``body``'s material point at ``point`` along ``direction``.

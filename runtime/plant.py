@@ -293,19 +293,9 @@ class ConstrainedPlant:
         assert self._integrate is not None
         return ca.vertcat(self._integrate(q, e[:self.n_v], 1.0), nu + e[self.n_v:])
 
-    def tangent_rates(self, z0: Symbolic, e: Symbolic, u: Symbolic, p: Symbolic) -> Symbolic:
-        """``de/dt`` of the tangent coordinates ``e`` about ``z0`` (``z = perturb(z0, e)``), exact to
-        first order at ``e = 0`` (``dq_e/dt = dexp^-1(qd) = qd + [q_e, qd] / 2 + ...``): their
-        Jacobians at ``e = 0`` are the linearization in the tangent space."""
-        z = self.perturb(z0, e)
-        rate, qd = reduced_rates(self._fd, self._A, z, u, p, self.independent, self.dependent)
-        if not self._group:
-            return rate
-        assert self._bracket is not None
-        return ca.vertcat(qd + self._bracket(e[:self.n_v], qd) / 2, rate[self.n_v:])
-
     def chart_rates(self, z0: Symbolic, e: Symbolic, u: Symbolic, p: Symbolic) -> Symbolic:
-        """``de/dt`` of the chart ``z = perturb(z0, e)``, exact at any ``e`` (not only at 0):
+        """``de/dt`` of the chart ``z = perturb(z0, e)``, exact at any ``e`` (not only at 0; its Jacobians
+        at ``e = 0`` are the linearization in the tangent space):
         ``e_q' = J^+ q'`` with ``J = d integrate(q0, e_q) / d e_q`` (full column rank for rotations
         below pi) and ``q'`` the kinematic map of the speeds (symbolic ``e``)."""
         z = self.perturb(z0, e)

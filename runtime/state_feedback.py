@@ -123,7 +123,7 @@ def linearize(model: GeneratedModel, point: TrimResult) -> tuple[np.ndarray, np.
     pl = ConstrainedPlant(model)
     e, u = ca.SX.sym("e", pl.n_e), ca.SX.sym("u", pl.n_u)
     z0 = ca.DM(point.state(model))
-    rate = pl.tangent_rates(z0, e, u, ca.DM(model.param_vector(point.p)))
+    rate = pl.chart_rates(z0, e, u, ca.DM(model.param_vector(point.p)))
     f = ca.Function("jacobians", [e, u], [ca.jacobian(rate, e), ca.jacobian(rate, u)])
     F, G = f(np.zeros(pl.n_e), point.u)
     return np.asarray(F, dtype=float), np.asarray(G, dtype=float)
