@@ -169,7 +169,14 @@ def test_one_process_two_and_four_workers_are_bit_identical(cluster2, tmp_path):
     np.testing.assert_allclose(one["peak"], reference_values()["peak"], rtol=1e-12)
 
 
-def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
+def test_a_killed_worker_has_its_chunks_recomputed_once(tmp_path):
+    """On a cluster of its own: the killed worker's restart must not race the shared cluster's other tests."""
+    with par.DaskExecutor(workers=2, dashboard=False, quiet=True) as ex:
+        ex.client.wait_for_workers(2, timeout=60)
+        _killed_worker_study(ex, tmp_path)
+
+
+def _killed_worker_study(cluster, tmp_path) -> None:
     sh = tasks.shared(log=str(tmp_path))
     killed = []
 
@@ -186,7 +193,7 @@ def test_a_killed_worker_has_its_chunks_recomputed_once(cluster2, tmp_path):
         arrived[res.chunk.start] = arrived.get(res.chunk.start, 0) + 1
         kill_the_sender(res)
 
-    out = study(cluster2, task=tasks.slow_walk, chunk_size=5, shared=sh, on_result=count_and_kill)
+    out = study(cluster, task=tasks.slow_walk, chunk_size=5, shared=sh, on_result=count_and_kill)
     ref = study(shared=tasks.shared())
     assert all(np.array_equal(out[k], ref[k]) for k in ("peak", "final", "index"))
     starts = [p.name.split("-") for p in tmp_path.iterdir()]
